@@ -1,0 +1,1 @@
+"""The application: workspace + duckdb store, the stage pipeline, exports, evaluation, the CLI."""
