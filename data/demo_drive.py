@@ -54,8 +54,11 @@ class DriveConfig:
     """Settings of the synthetic drive. Lengths in metres, angles in degrees."""
 
     seed: int = 7
-    #: Frames per version, spread evenly along the path (constant speed).
+    #: Frames per version, spread evenly along the driven part of the path (constant speed).
     frames: int = 48
+    #: How much of the path is driven, from its start (0..1]: a shorter drive, same frame spacing
+    #: when ``frames`` is scaled alike.
+    path_fraction: float = 1.0
     width: int = 640
     height: int = 480
     #: Focal length in pixels at 640 px width (scaled with ``width``): about 65 degrees across.
@@ -124,7 +127,7 @@ def frame_poses(cfg: DriveConfig) -> list[dict]:
     phases = rng.uniform(0, 2 * math.pi, 4)
     out = []
     for i in range(cfg.frames):
-        s = PATH_LENGTH_M * i / max(1, cfg.frames - 1)
+        s = cfg.path_fraction * PATH_LENGTH_M * i / max(1, cfg.frames - 1)
         pos, heading = path_pose(s)
         pitch = cfg.pitch_down_deg + cfg.wobble_deg * math.sin(1.3 * s + phases[0]) * math.cos(0.7 * s + phases[1])
         roll = cfg.wobble_deg * math.sin(1.1 * s + phases[2]) * math.cos(0.5 * s + phases[3])

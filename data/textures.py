@@ -59,7 +59,7 @@ def speckle(noise: Noise, u: np.ndarray, v: np.ndarray, salt: int, density: floa
     Blob-like, high-contrast detail is what SIFT's difference-of-Gaussians responds to.
     """
     out = np.zeros(np.shape(u), np.float32)
-    for k, scale in enumerate((0.012, 0.03, 0.08)):
+    for k, scale in enumerate((0.012, 0.03, 0.08, 0.2)):
         n = noise(u, v, scale, salt * 13 + k)
         out[n > 1 - density / 2] = 1.0
         out[n < density / 2] = -1.0

@@ -1,0 +1,174 @@
+"""The ``mapreview`` command line.
+
+Every command takes ``--workspace PATH`` (default ``$MAPREVIEW_WORKSPACE`` or
+``./mapreview-workspace``). User errors print one ``error:`` line naming the file or object and
+exit with status 2; ``--debug`` shows the traceback as well.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import traceback
+from pathlib import Path
+
+from backend.errors import MapreviewError
+from backend.workspace import Workspace, check_name
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT, e.g. 640x480, got {text!r}") from None
+    if w < 16 or h < 16:
+        raise argparse.ArgumentTypeError(f"image size {text} is too small")
+    return w, h
+
+
+def _drive_config(args: argparse.Namespace):
+    from data.demo_drive import DriveConfig
+
+    w, h = args.size
+    return DriveConfig(seed=args.seed, frames=args.frames, width=w, height=h)
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from backend.demo import run_demo
+    from backend.status import format_status, workspace_status
+
+    ws = Workspace.resolve(args.workspace)
+    result = run_demo(ws, _drive_config(args))
+    status = workspace_status(ws)
+    print(format_status({**status, "sites": [s for s in status["sites"] if s["name"] == result["site"]],
+                         "failures": []}))
+    print(f"\ndemo drive (ground truth): {result['drive']}")
+    for v in result["versions"]:
+        print(f"frames of {result['site']}/{v}: {ws.version_dir(result['site'], v)}")
+    print(f"store: {ws.db_path}")
+    if not args.no_view:
+        print("(the viewer is not part of this release yet: nothing to serve; results are in the store above)")
+    return 0
+
+
+def cmd_generate(args: argparse.Namespace) -> int:
+    from data.demo_drive import generate_site
+
+    out = Path(args.out)
+    site = generate_site(out, _drive_config(args))
+    for v, s in site["render_seconds"].items():
+        print(f"{out / v}: {args.frames} frames rendered in {s:.1f} s")
+    print(f"{out / 'site.json'}: {len(site['changes'])} changes between versions")
+    return 0
+
+
+def cmd_ingest(args: argparse.Namespace) -> int:
+    from backend.ingest import INGEST, IngestConfig
+    from backend.stage import StageContext, run_stage
+
+    ws = Workspace.resolve(args.workspace)
+    cfg = IngestConfig(source=str(Path(args.path).expanduser().resolve()), fps=args.fps, blur_ratio=args.blur_ratio,
+                       max_frames=args.max_frames)
+    ctx = StageContext(ws, check_name("site", args.site), check_name("version", args.version), "ingest", cfg,
+                       force=args.force)
+    summary = run_stage(ctx, INGEST)
+    if summary is None:
+        print(f"{args.site}/{args.version}: already ingested from {cfg.source} with these settings; nothing to do")
+    else:
+        skipped = len(summary["skipped"])
+        print(f"{args.site}/{args.version}: {summary['frames']} frames ingested from {cfg.source}"
+              + (f" ({skipped} skipped, see notes above)" if skipped else ""))
+    return 0
+
+
+def cmd_process(args: argparse.Namespace) -> int:
+    from backend.pipeline import process
+
+    ws = Workspace.resolve(args.workspace)
+    results = process(ws, args.site, args.version, force=tuple(args.force or ()), until=args.until)
+    for name, summary in results.items():
+        print(f"{args.site}/{args.version} {name}: " + ("already done" if summary is None else "done"))
+    return 0
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    from backend.status import format_status, workspace_status
+
+    ws = Workspace.resolve(args.workspace)
+    status = workspace_status(ws)
+    print(format_status(status))
+    if args.json:
+        Path(args.json).write_text(json.dumps(status, indent=1))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--workspace", default=argparse.SUPPRESS, metavar="PATH",
+                        help="workspace folder (default: $MAPREVIEW_WORKSPACE or ./mapreview-workspace)")
+    common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show tracebacks")
+    parser = argparse.ArgumentParser(prog="mapreview", parents=[common],
+                                     description="Up-to-date indoor 3D maps from a robot drive.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    def drive_options(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--frames", type=int, default=48, help="frames per version (default 48)")
+        p.add_argument("--seed", type=int, default=7, help="seed of textures and camera wobble (default 7)")
+        p.add_argument("--size", type=_size, default=(640, 480), metavar="WxH", help="image size (default 640x480)")
+
+    p = sub.add_parser("demo", parents=[common], help="generate the demo site (two versions), ingest and process it")
+    drive_options(p)
+    p.add_argument("--no-view", action="store_true", help="stop before serving the viewer")
+    p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("generate-demo", parents=[common], help="write the synthetic demo drive with ground truth")
+    p.add_argument("out", help="output folder (one sequence folder per version + site.json)")
+    drive_options(p)
+    p.set_defaults(func=cmd_generate)
+
+    p = sub.add_parser("ingest", parents=[common], help="frames of a video or image folder into SITE/VERSION")
+    p.add_argument("site")
+    p.add_argument("version")
+    p.add_argument("path", help="a video file or a folder of images")
+    p.add_argument("--fps", type=float, default=2.0,
+                   help="target frame rate for videos and timestamped folders; 0 keeps every frame (default 2)")
+    p.add_argument("--blur-ratio", type=float, default=0.35,
+                   help="drop frames softer than this fraction of their neighbours' median sharpness; 0 keeps all")
+    p.add_argument("--max-frames", type=int, default=None, help="keep at most this many frames")
+    p.add_argument("--force", action="store_true", help="replace frames ingested before from another source")
+    p.set_defaults(func=cmd_ingest)
+
+    p = sub.add_parser("process", parents=[common], help="run the pipeline stages not yet done for SITE/VERSION")
+    p.add_argument("site")
+    p.add_argument("version")
+    p.add_argument("--force", action="append", metavar="STAGE", help="re-run this stage even if done (repeatable)")
+    p.add_argument("--until", metavar="STAGE", help="stop after this stage")
+    p.set_defaults(func=cmd_process)
+
+    p = sub.add_parser("status", parents=[common], help="sites, versions, stages done, failures")
+    p.add_argument("--json", metavar="PATH", help="also write the status as JSON")
+    p.set_defaults(func=cmd_status)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    args.workspace = getattr(args, "workspace", None)
+    args.debug = getattr(args, "debug", False)
+    try:
+        return args.func(args)
+    except MapreviewError as exc:
+        if args.debug:
+            traceback.print_exc()
+        print(f"error: {exc}", file=sys.stderr)
+        if exc.__cause__ is not None and not args.debug:
+            print("(run with --debug for the traceback)", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted; what was committed before is kept", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,110 @@
+"""The store's schema, as an ordered list of migrations (never edit a released one; append).
+
+Conventions: names are ``snake_case``; times are ``TIMESTAMP`` in UTC; poses are
+``cam_from_world`` as 12 doubles (row-major 3x4, OpenCV camera axes, metres); free-form,
+stage-specific values go into ``JSON`` columns. DuckDB's foreign keys forbid updating referenced
+rows, so relations are kept by the code (``backend.store``) instead of by constraints.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Migration:
+    version: int
+    description: str
+    statements: tuple[str, ...]
+
+
+MIGRATIONS: tuple[Migration, ...] = (
+    Migration(1, "initial schema: sites, versions, frames, runs, detections, annotations, reviews", (
+        """CREATE SEQUENCE site_ids START 1""",
+        """CREATE TABLE sites (
+            site_id INTEGER PRIMARY KEY DEFAULT nextval('site_ids'),
+            name VARCHAR NOT NULL UNIQUE,
+            created_at TIMESTAMP NOT NULL,
+            description VARCHAR
+        )""",
+        """CREATE SEQUENCE version_ids START 1""",
+        """CREATE TABLE versions (
+            version_id INTEGER PRIMARY KEY DEFAULT nextval('version_ids'),
+            site_id INTEGER NOT NULL,
+            name VARCHAR NOT NULL,
+            created_at TIMESTAMP NOT NULL,
+            source VARCHAR NOT NULL,          -- the drive: absolute path of the video or folder
+            source_kind VARCHAR NOT NULL CHECK (source_kind IN ('video', 'images')),
+            status VARCHAR NOT NULL,          -- the last stage done, or 'failed: STAGE'
+            UNIQUE (site_id, name)
+        )""",
+        """CREATE TABLE frames (
+            version_id INTEGER NOT NULL,
+            idx INTEGER NOT NULL,             -- 0-based, in drive order
+            timestamp_s DOUBLE,               -- seconds from the start of the drive, NULL if unknown
+            image_path VARCHAR NOT NULL,      -- relative to the version folder
+            source_name VARCHAR NOT NULL,     -- file name in the source folder, or 'VIDEO@frame N'
+            width INTEGER NOT NULL,
+            height INTEGER NOT NULL,
+            sharpness DOUBLE NOT NULL,        -- variance of the Laplacian at 320 px width
+            registered BOOLEAN,               -- NULL until posed
+            unregistered_reason VARCHAR,
+            cam_from_world DOUBLE[12],
+            camera_model VARCHAR,
+            camera_params DOUBLE[],
+            PRIMARY KEY (version_id, idx)
+        )""",
+        """CREATE SEQUENCE run_ids START 1""",
+        """CREATE TABLE runs (
+            run_id INTEGER PRIMARY KEY DEFAULT nextval('run_ids'),
+            site VARCHAR NOT NULL,            -- names, so a failed first ingest is recorded too
+            version VARCHAR NOT NULL,
+            stage VARCHAR NOT NULL,
+            status VARCHAR NOT NULL CHECK (status IN ('done', 'failed')),
+            config JSON NOT NULL,             -- the resolved stage config
+            packages JSON NOT NULL,           -- python + package versions
+            started_at TIMESTAMP NOT NULL,
+            ended_at TIMESTAMP NOT NULL,
+            error VARCHAR,
+            summary JSON                      -- stage-specific figures (counts, timings, skips)
+        )""",
+        """CREATE TABLE detections (
+            version_id INTEGER NOT NULL,
+            frame_idx INTEGER NOT NULL,
+            module VARCHAR NOT NULL,          -- e.g. floor, vp, gap, dispersion, depth, fused
+            run_id INTEGER NOT NULL,
+            verdict BOOLEAN,                  -- obstacle verdict where the module gives one
+            feature DOUBLE,                   -- the module's scalar feature
+            "values" JSON,                    -- every other intermediate value
+            artifact VARCHAR,                 -- a file (mask, overlay) relative to the version folder
+            PRIMARY KEY (version_id, frame_idx, module)
+        )""",
+        """CREATE TABLE annotations (
+            annotation_id VARCHAR PRIMARY KEY,  -- uuid4
+            version_id INTEGER NOT NULL,
+            kind VARCHAR NOT NULL CHECK (kind IN ('polyline', 'polygon', 'freehand', 'measurement')),
+            points JSON NOT NULL,             -- [[x, y, z], ...] world frame, metres
+            title VARCHAR NOT NULL,
+            note VARCHAR,
+            status VARCHAR NOT NULL CHECK (status IN ('open', 'in progress', 'resolved')),
+            category VARCHAR,
+            author VARCHAR NOT NULL,
+            camera JSON,                      -- the view it was drawn from
+            created_at TIMESTAMP NOT NULL,
+            updated_at TIMESTAMP NOT NULL,
+            deleted_at TIMESTAMP
+        )""",
+        """CREATE SEQUENCE review_ids START 1""",
+        """CREATE TABLE reviews (
+            review_id INTEGER PRIMARY KEY DEFAULT nextval('review_ids'),
+            version_id INTEGER NOT NULL,
+            frame_idx INTEGER NOT NULL,
+            verdict VARCHAR NOT NULL CHECK (verdict IN ('true_positive', 'false_positive', 'wrong_label')),
+            author VARCHAR NOT NULL,
+            note VARCHAR,
+            created_at TIMESTAMP NOT NULL
+        )""",
+    )),
+)
+
+LATEST = MIGRATIONS[-1].version

@@ -1,0 +1,115 @@
+"""What a pipeline stage is, and how one runs: resumable, recorded as a run, one transaction.
+
+A stage is a :class:`Stage`: a config dataclass (its fields are the stage's settings, resolved
+and stored with every run), a ``run`` function that computes and then commits its results
+together with its run record in one transaction (:meth:`StageContext.commit`), and an
+``is_done`` test that lets ``process`` skip what is stored. A failing stage is recorded as a
+failed run with its error; a killed one leaves no trace.
+"""
+
+from __future__ import annotations
+
+import platform
+import sys
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from datetime import datetime
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import duckdb
+from tqdm import tqdm
+
+from backend.errors import MapreviewError
+from backend.store import Store, utcnow
+from backend.workspace import Workspace
+
+_PACKAGES = ("mapreview", "numpy", "opencv-python-headless", "open3d-cpu", "pycolmap", "onnxruntime", "duckdb",
+             "trimesh", "viser")
+
+
+def package_versions() -> dict[str, str | None]:
+    """Python, platform and the versions of the packages results depend on (None if absent)."""
+    out: dict[str, str | None] = {"python": sys.version.split()[0], "platform": platform.platform()}
+    for name in _PACKAGES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+@dataclass
+class StageContext:
+    """What a running stage may use: where it works, how to report, how to commit."""
+
+    workspace: Workspace
+    site: str
+    version: str
+    stage: str
+    config: Any
+    force: bool = False
+    started_at: datetime = field(default_factory=utcnow)
+    #: Messages for the user (skipped files, notes); printed above the progress bar.
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def store(self) -> Store:
+        return self.workspace.store()
+
+    @property
+    def version_dir(self) -> Path:
+        return self.workspace.version_dir(self.site, self.version)
+
+    def progress(self, total: int | None, desc: str, unit: str = "frame") -> tqdm:
+        """A terminal progress bar (silent when stderr is not a terminal)."""
+        return tqdm(total=total, desc=f"{self.site}/{self.version} {desc}", unit=unit, disable=None,
+                    dynamic_ncols=True, leave=False)
+
+    def note(self, message: str) -> None:
+        self.notes.append(message)
+        tqdm.write(f"note: {message}", file=sys.stderr)
+
+    def commit(self, write: Callable[[duckdb.DuckDBPyConnection], None], summary: dict) -> int:
+        """Run ``write`` and record this run as done, in one transaction. Returns the run id."""
+        with self.store.transaction() as con:
+            write(con)
+            return self.store.record_run(
+                con, site=self.site, version=self.version, stage=self.stage, status="done",
+                config=asdict(self.config), packages=package_versions(), started_at=self.started_at,
+                summary=summary | {"notes": self.notes})
+
+
+@dataclass(frozen=True)
+class Stage:
+    name: str
+    config_type: type
+    #: Computes the stage and commits through ``ctx.commit``; returns the run summary.
+    run: Callable[[StageContext], dict]
+    #: True when the stored results are current for this config (``process`` skips the stage).
+    is_done: Callable[[StageContext], bool]
+    description: str = ""
+
+
+def run_stage(ctx: StageContext, stage: Stage) -> dict | None:
+    """Run one stage unless it is done (or forced). Returns its summary, None when skipped.
+
+    Raises:
+        MapreviewError: the stage failed; the failure (with its error) is recorded first.
+    """
+    if not ctx.force and stage.is_done(ctx):
+        return None
+    try:
+        return stage.run(ctx)
+    except (Exception, KeyboardInterrupt) as exc:
+        message = "interrupted by the user" if isinstance(exc, KeyboardInterrupt) else str(exc)
+        if not isinstance(exc, (MapreviewError, KeyboardInterrupt)):
+            message = f"{type(exc).__name__}: {exc}"
+        with ctx.store.transaction() as con:
+            ctx.store.record_run(con, site=ctx.site, version=ctx.version, stage=stage.name, status="failed",
+                                 config=asdict(ctx.config), packages=package_versions(), started_at=ctx.started_at,
+                                 error=message, summary={"notes": ctx.notes})
+        if isinstance(exc, MapreviewError):
+            raise
+        raise MapreviewError(f"{ctx.site}/{ctx.version}: stage {stage.name} failed: {message}") from exc
