@@ -126,10 +126,14 @@ class Store:
                     for sql in m.statements:
                         con.execute(sql)
                     con.execute("INSERT INTO schema_migrations VALUES (?, ?, ?)", [m.version, m.description, utcnow()])
-                except BaseException:
+                except BaseException as exc:
                     con.execute("ROLLBACK")
+                    if isinstance(exc, duckdb.Error):
+                        raise MapreviewError(f"{self.path}: migration {m.version} ({m.description}) failed: {exc}; "
+                                             f"the store stays at schema version {current}") from exc
                     raise
                 con.execute("COMMIT")
+                current = m.version
         finally:
             con.close()
         self._migrated = True

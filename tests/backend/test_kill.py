@@ -1,0 +1,76 @@
+"""A process killed in the middle of a stage leaves the store as it was before the stage."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from backend.cli import main
+from backend.workspace import Workspace
+
+
+def _frames(ws: Path) -> list[tuple]:
+    store = Workspace(ws).store()
+    with store.reader() as con:
+        return con.execute("SELECT idx, image_path, source_name FROM frames ORDER BY idx").fetchall()
+
+
+def _long_video(path: Path, n: int = 400) -> Path:
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 24.0, (640, 480))
+    rng = np.random.default_rng(0)
+    base = cv2.resize((rng.random((120, 200, 3)) * 255).astype(np.uint8), (1600, 960), interpolation=cv2.INTER_NEAREST)
+    for i in range(n):
+        writer.write(base[i: i + 480, i: i + 640])
+    writer.release()
+    return path
+
+
+def test_kill_during_ingest_keeps_the_previous_frames(tmp_path):
+    ws = tmp_path / "ws"
+    first = tmp_path / "first"
+    first.mkdir()
+    for i in range(3):
+        cv2.imwrite(str(first / f"{i}.png"), (np.random.default_rng(i).random((240, 320, 3)) * 255).astype(np.uint8))
+    assert main(["--workspace", str(ws), "ingest", "s", "v1", str(first)]) == 0
+    before = _frames(ws)
+    vdir = Workspace(ws).version_dir("s", "v1")
+    (old_folder,) = [p for p in vdir.iterdir()]
+
+    video = _long_video(tmp_path / "long.avi")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "backend.cli", "--workspace", str(ws), "ingest", "s", "v1", str(video),
+         "--fps", "0", "--force"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 60
+    try:
+        # Kill it once it has written a good part of the new frames, well before it commits.
+        while time.monotonic() < deadline:
+            staged = [p for p in vdir.iterdir() if p != old_folder]
+            if staged and len(list(staged[0].iterdir())) >= 40:
+                break
+            assert proc.poll() is None, "ingest finished before it could be killed"
+            time.sleep(0.02)
+        else:
+            raise AssertionError("ingest never started writing frames")
+        os.kill(proc.pid, signal.SIGKILL)
+    finally:
+        proc.wait(timeout=30)
+    assert proc.returncode == -signal.SIGKILL
+
+    # The store is exactly as before: same frames, same files, no trace of the killed run.
+    assert _frames(ws) == before
+    assert all((vdir / rel).exists() for _, rel, _ in before)
+    store = Workspace(ws).store()
+    with store.reader() as con:
+        assert con.execute("SELECT stage, status FROM runs ORDER BY run_id").fetchall() == [("ingest", "done")]
+    # A new run cleans up the killed run's partial folder and completes.
+    assert main(["--workspace", str(ws), "ingest", "s", "v1", str(video), "--fps", "2", "--force"]) == 0
+    after = _frames(ws)
+    assert len(after) == 34 and after[0][2] != before[0][2]  # 400 frames at 24 fps = 16.7 s, at 2 fps
+    assert [p.name for p in vdir.iterdir()] == [after[0][1].split("/")[0]]
