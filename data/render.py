@@ -103,7 +103,12 @@ class SiteRenderer:
         )
 
     def _shade(self, albedo: np.ndarray, p: np.ndarray, n: np.ndarray, view: np.ndarray, material: str) -> np.ndarray:
-        """Ambient + Lambert + Blinn-Phong from the ceiling lights (no shadows), linear RGB."""
+        """Ambient + Lambert + glossy reflection of the ceiling lights (no shadows), linear RGB.
+
+        Glossy materials add a Fresnel-weighted sheen (Schlick) that brightens towards grazing
+        angles, and Blinn-Phong highlights of the lights; both depend on the viewpoint, as the
+        reflections on a polished floor do.
+        """
         diffuse = np.full(len(p), 0.12, np.float32)
         specular = np.zeros(len(p), np.float32)
         strength, shininess = GLOSS.get(material, (0.0, 1.0))
@@ -116,7 +121,12 @@ class SiteRenderer:
             if strength > 0:
                 half = l - view
                 half /= np.linalg.norm(half, axis=1, keepdims=True)
-                specular += strength * np.maximum(0, np.sum(n * half, axis=1)) ** shininess * falloff
+                # Highlights are not dimmed with distance as much as diffuse light: a polished
+                # floor mirrors lights far down the corridor.
+                specular += strength * np.maximum(0, np.sum(n * half, axis=1)) ** shininess * np.sqrt(falloff)
+        if strength > 0:
+            cos_view = np.abs(np.sum(n * view, axis=1))
+            specular += strength * 0.25 * (0.04 + 0.96 * (1 - cos_view) ** 5)
         return albedo * diffuse[:, None] + specular[:, None]
 
 

@@ -155,6 +155,6 @@ MATERIALS = ("tiles", "tiles_diagonal", "stripes", "plaster", "ceiling", "cardbo
 
 #: Specular strength and shininess per material (glossy highlights from the ceiling lights).
 GLOSS: dict[str, tuple[float, float]] = {
-    "tiles": (0.6, 60.0), "tiles_diagonal": (0.6, 60.0), "plastic": (0.3, 30.0), "metal": (0.5, 20.0),
+    "tiles": (0.3, 30.0), "tiles_diagonal": (0.3, 30.0), "plastic": (0.3, 30.0), "metal": (0.5, 20.0),
     "painting": (0.15, 80.0),
 }
