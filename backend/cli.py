@@ -82,13 +82,58 @@ def cmd_ingest(args: argparse.Namespace) -> int:
     return 0
 
 
+def _pose_config(args: argparse.Namespace, camera_height_default: float | None):
+    from dataclasses import replace
+
+    from backend.pose import PoseConfig
+
+    cfg = PoseConfig()
+    height = camera_height_default if args.camera_height is None else args.camera_height
+    return replace(cfg, sfm=replace(cfg.sfm, mapper=args.mapper, matcher=args.matcher),
+                   align=replace(cfg.align, camera_height_m=None if height == 0 else height, speed_m_s=args.speed,
+                                 scale_factor=args.scale_factor))
+
+
 def cmd_process(args: argparse.Namespace) -> int:
     from backend.pipeline import process
+    from backend.pose import PoseConfig
 
     ws = Workspace.resolve(args.workspace)
-    results = process(ws, args.site, args.version, force=tuple(args.force or ()), until=args.until)
+    configs = {"pose": _pose_config(args, PoseConfig().align.camera_height_m)}
+    results = process(ws, args.site, args.version, configs=configs, force=tuple(args.force or ()), until=args.until)
     for name, summary in results.items():
         print(f"{args.site}/{args.version} {name}: " + ("already done" if summary is None else "done"))
+    return 0
+
+
+def cmd_frames(args: argparse.Namespace) -> int:
+    ws = Workspace.resolve(args.workspace)
+    store = ws.store()
+    with store.reader() as con:
+        vid = store.require_version(con, args.site, args.version)
+        where = "AND registered IS NOT TRUE" if args.unregistered else ""
+        rows = con.execute(f"SELECT idx, source_name, timestamp_s, registered, num_points, reproj_error_px, "
+                           f"unregistered_reason FROM frames WHERE version_id = ? {where} ORDER BY idx", [vid]).fetchall()
+    print(f"{'frame':>5}  {'time s':>8}  {'posed':<5}  {'points':>6}  {'err px':>6}  source / reason")
+    for idx, name, t, reg, npts, err, reason in rows:
+        posed = "-" if reg is None else ("yes" if reg else "no")
+        print(f"{idx:>5}  {'' if t is None else f'{t:8.2f}':>8}  {posed:<5}  {'' if npts is None else npts:>6}  "
+              f"{'' if err is None else f'{err:6.2f}':>6}  {name}" + (f": {reason}" if reason else ""))
+    print(f"{len(rows)} frames" + (" not registered" if args.unregistered else ""))
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from backend.evaluate import eval_poses, format_poses
+
+    dataset = Path(args.dataset).expanduser().resolve()
+    # Camera height: the demo drive says its own (drive.json); elsewhere only when given.
+    result = eval_poses(dataset, _pose_config(args, None), stride=args.stride, limit=args.limit)
+    print(format_poses(result))
+    for name, reason in result["unregistered"].items():
+        print(f"  not registered: {name}: {reason}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=1))
     return 0
 
 
@@ -139,12 +184,37 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="replace frames ingested before from another source")
     p.set_defaults(func=cmd_ingest)
 
+    def pose_options(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--camera-height", type=float, metavar="M",
+                       help="camera height above the floor for metric scale (0: unknown); default: the robot's 0.3 m "
+                            "(eval: the demo drive's own, else unknown)")
+        p.add_argument("--speed", type=float, metavar="M_S", help="robot speed for metric scale, with timestamps")
+        p.add_argument("--scale-factor", type=float, metavar="F", help="metres per SfM unit (overrides the others)")
+        p.add_argument("--mapper", choices=("incremental", "global"), default="incremental")
+        p.add_argument("--matcher", choices=("auto", "sequential", "exhaustive"), default="auto")
+
     p = sub.add_parser("process", parents=[common], help="run the pipeline stages not yet done for SITE/VERSION")
     p.add_argument("site")
     p.add_argument("version")
+    pose_options(p)
     p.add_argument("--force", action="append", metavar="STAGE", help="re-run this stage even if done (repeatable)")
     p.add_argument("--until", metavar="STAGE", help="stop after this stage")
     p.set_defaults(func=cmd_process)
+
+    p = sub.add_parser("frames", parents=[common], help="list the frames of SITE/VERSION (pose, points, reason)")
+    p.add_argument("site")
+    p.add_argument("version")
+    p.add_argument("--unregistered", action="store_true", help="only frames that are not posed, with the reason")
+    p.set_defaults(func=cmd_frames)
+
+    p = sub.add_parser("eval", parents=[common], help="measure a stage against ground truth")
+    p.add_argument("kind", choices=("poses",))
+    p.add_argument("dataset", help="a sequence folder (frame-N.color.*, frame-N.pose.txt, camera-intrinsics.txt)")
+    p.add_argument("--stride", type=int, default=1, help="every Nth frame")
+    p.add_argument("--limit", type=int, default=None, help="at most N frames (after the stride)")
+    p.add_argument("--json", metavar="PATH", help="also write the figures as JSON")
+    pose_options(p)
+    p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("status", parents=[common], help="sites, versions, stages done, failures")
     p.add_argument("--json", metavar="PATH", help="also write the status as JSON")

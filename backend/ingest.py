@@ -20,13 +20,15 @@ import cv2
 import duckdb
 
 from backend.errors import MapreviewError
-from backend.stage import Stage, StageContext
+from backend.stage import Stage, StageContext, config_dict
 from reconstruction.frames import (
     IMAGE_SUFFIXES, Candidate, FrameSourceError, Skipped, reject_blurred, scan_image_folder,
     scan_video, subsample_by_time, video_frame_count,
 )
 
 _FRAMES_PREFIX = "frames-"
+#: Tables of results computed from a version's frames: replaced frames invalidate them.
+DERIVED_TABLES = ("detections", "reconstructions", "sparse_points", "point_tracks")
 
 
 @dataclass(frozen=True)
@@ -90,7 +92,7 @@ def is_done(ctx: StageContext) -> bool:
         last = ctx.store.last_run(con, ctx.site, ctx.version, "ingest")
     if last is None or not source.exists():
         return False
-    return last["config"] == asdict(cfg) and last["summary"].get("fingerprint") == fingerprint(source)
+    return last["config"] == config_dict(cfg) and last["summary"].get("fingerprint") == fingerprint(source)
 
 
 def run(ctx: StageContext) -> dict:
@@ -117,9 +119,10 @@ def run(ctx: StageContext) -> dict:
         rows = [(i, c.time_s, f"{folder}/{_frame_file(i, c)}", c.name, c.width, c.height, c.sharpness)
                 for i, c in enumerate(kept)]
 
-        def write(con: duckdb.DuckDBPyConnection) -> None:
+        def write(con: duckdb.DuckDBPyConnection, run_id: int) -> None:
             vid = store.ensure_version(con, ctx.site, ctx.version, source=str(source), source_kind=kind)
-            con.execute("DELETE FROM detections WHERE version_id = ?", [vid])
+            for table in DERIVED_TABLES:
+                con.execute(f"DELETE FROM {table} WHERE version_id = ?", [vid])
             con.execute("DELETE FROM frames WHERE version_id = ?", [vid])
             con.executemany(
                 "INSERT INTO frames (version_id, idx, timestamp_s, image_path, source_name, width, height, sharpness) "

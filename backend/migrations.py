@@ -107,4 +107,41 @@ MIGRATIONS: tuple[Migration, ...] = (
     )),
 )
 
+MIGRATIONS += (
+    Migration(2, "pose stage: reconstructions, sparse points and their tracks, per-frame reprojection error", (
+        """CREATE TABLE reconstructions (
+            version_id INTEGER PRIMARY KEY,
+            run_id INTEGER NOT NULL,
+            camera_model VARCHAR NOT NULL,
+            camera_params DOUBLE[] NOT NULL,
+            width INTEGER NOT NULL,
+            height INTEGER NOT NULL,
+            frames INTEGER NOT NULL,
+            registered INTEGER NOT NULL,
+            points INTEGER NOT NULL,
+            mean_reproj_error_px DOUBLE,
+            world_from_sfm DOUBLE[16] NOT NULL,  -- row-major similarity, SfM frame -> world
+            alignment JSON NOT NULL,          -- scale, its source and uncertainty, up source, floor
+            other_models JSON NOT NULL        -- smaller models the mapper also built (dropped)
+        )""",
+        """CREATE TABLE sparse_points (
+            version_id INTEGER NOT NULL,
+            point_id INTEGER NOT NULL,
+            x DOUBLE NOT NULL, y DOUBLE NOT NULL, z DOUBLE NOT NULL,   -- world frame, metres
+            r UTINYINT NOT NULL, g UTINYINT NOT NULL, b UTINYINT NOT NULL,
+            error_px DOUBLE NOT NULL,         -- mean reprojection error
+            track_length INTEGER NOT NULL,
+            PRIMARY KEY (version_id, point_id)
+        )""",
+        """CREATE TABLE point_tracks (         -- which frames saw each point, and where
+            version_id INTEGER NOT NULL,
+            point_id INTEGER NOT NULL,
+            frame_idx INTEGER NOT NULL,
+            u REAL NOT NULL, v REAL NOT NULL  -- pixels, COLMAP convention (centres at +0.5)
+        )""",
+        "ALTER TABLE frames ADD COLUMN reproj_error_px DOUBLE",
+        "ALTER TABLE frames ADD COLUMN num_points INTEGER",
+    )),
+)
+
 LATEST = MIGRATIONS[-1].version

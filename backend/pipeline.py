@@ -11,10 +11,11 @@ from typing import Any
 
 from backend.errors import MapreviewError
 from backend.ingest import INGEST, IngestConfig
+from backend.pose import POSE
 from backend.stage import Stage, StageContext, run_stage
 from backend.workspace import Workspace
 
-STAGES: tuple[Stage, ...] = (INGEST,)
+STAGES: tuple[Stage, ...] = (INGEST, POSE)
 
 
 def stage(name: str) -> Stage:

@@ -9,6 +9,7 @@ failed run with its error; a killed one leaves no trace.
 
 from __future__ import annotations
 
+import json
 import platform
 import sys
 from collections.abc import Callable
@@ -27,6 +28,11 @@ from backend.workspace import Workspace
 
 _PACKAGES = ("mapreview", "numpy", "opencv-python-headless", "open3d-cpu", "pycolmap", "onnxruntime", "duckdb",
              "trimesh", "viser")
+
+
+def config_dict(config: Any) -> dict:
+    """A stage config as stored (JSON types: tuples become lists), for storing and comparing."""
+    return json.loads(json.dumps(asdict(config)))
 
 
 def package_versions() -> dict[str, str | None]:
@@ -71,14 +77,19 @@ class StageContext:
         self.notes.append(message)
         tqdm.write(f"note: {message}", file=sys.stderr)
 
-    def commit(self, write: Callable[[duckdb.DuckDBPyConnection], None], summary: dict) -> int:
-        """Run ``write`` and record this run as done, in one transaction. Returns the run id."""
+    def commit(self, write: Callable[[duckdb.DuckDBPyConnection, int], None], summary: dict) -> int:
+        """Record this run as done and call ``write(con, run_id)``, in one transaction.
+
+        Returns:
+            The run id.
+        """
         with self.store.transaction() as con:
-            write(con)
-            return self.store.record_run(
+            run_id = self.store.record_run(
                 con, site=self.site, version=self.version, stage=self.stage, status="done",
-                config=asdict(self.config), packages=package_versions(), started_at=self.started_at,
+                config=config_dict(self.config), packages=package_versions(), started_at=self.started_at,
                 summary=summary | {"notes": self.notes})
+            write(con, run_id)
+            return run_id
 
 
 @dataclass(frozen=True)
@@ -108,7 +119,7 @@ def run_stage(ctx: StageContext, stage: Stage) -> dict | None:
             message = f"{type(exc).__name__}: {exc}"
         with ctx.store.transaction() as con:
             ctx.store.record_run(con, site=ctx.site, version=ctx.version, stage=stage.name, status="failed",
-                                 config=asdict(ctx.config), packages=package_versions(), started_at=ctx.started_at,
+                                 config=config_dict(ctx.config), packages=package_versions(), started_at=ctx.started_at,
                                  error=message, summary={"notes": ctx.notes})
         if isinstance(exc, MapreviewError):
             raise

@@ -13,7 +13,8 @@ from backend.errors import MapreviewError
 from backend.migrations import LATEST, MIGRATIONS, Migration
 from backend.store import Store, utcnow
 
-TABLES = {"schema_migrations", "sites", "versions", "frames", "runs", "detections", "annotations", "reviews"}
+TABLES = {"schema_migrations", "sites", "versions", "frames", "runs", "detections", "annotations", "reviews",
+          "reconstructions", "sparse_points", "point_tracks"}
 
 
 def _tables(path) -> set[str]:
@@ -50,6 +51,19 @@ def test_migration_keeps_data_and_is_applied_once(tmp_path):
         assert con.execute("SELECT name, notes FROM sites").fetchall() == [("lobby", None)]
         assert [r[0] for r in con.execute("SELECT version FROM schema_migrations ORDER BY 1").fetchall()] == \
             list(range(1, LATEST + 2))
+
+
+def test_release_1_store_migrates_with_its_frames(tmp_path):
+    path = tmp_path / "maps.duckdb"
+    v1 = Store(path, migrations=MIGRATIONS[:1])
+    with v1.transaction() as con:
+        vid = v1.ensure_version(con, "lobby", "v1", source="/drive", source_kind="images")
+        con.execute("INSERT INTO frames (version_id, idx, image_path, source_name, width, height, sharpness) "
+                    "VALUES (?, 0, 'frames-x/000000.png', 'a.png', 640, 480, 12.5)", [vid])
+    assert Store(path).migrate() == LATEST
+    with Store(path).reader() as con:
+        assert con.execute("SELECT idx, source_name, sharpness, reproj_error_px, num_points FROM frames").fetchall() \
+            == [(0, "a.png", 12.5, None, None)]
 
 
 def test_failed_migration_is_rolled_back(tmp_path):

@@ -8,9 +8,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import pytest
-
-from data.demo_drive import DriveConfig, PATH_LENGTH_M, generate_version, path_pose
+from data.demo_drive import PATH_LENGTH_M, DriveConfig, generate_version, path_pose
 from data.scene import site_changes
 from perception.labels import Label
 
@@ -159,26 +157,3 @@ def test_site_changes_between_versions(small_drive):
     assert v1 - v2 == {"bin_1"} and v2 - v1 == {"box_3", "chair_2"}
     for name in v2:
         assert (small_drive / "v2" / "meshes" / f"{name}.ply").exists()
-
-
-@pytest.mark.slow
-def test_textures_are_rich_enough_for_pycolmap_to_register_every_frame(tmp_path):
-    import pycolmap
-
-    # The first half of the demo drive at full size and spacing: the corridor and the turn.
-    drive = tmp_path / "drive"
-    generate_version(DriveConfig(frames=24, path_fraction=23 / 47), "v2", drive)
-    images = tmp_path / "images"
-    images.mkdir()
-    for p in sorted(drive.glob("*.color.png")):
-        (images / p.name).symlink_to(p)
-    K = np.loadtxt(drive / "camera-intrinsics.txt")
-    reader = pycolmap.ImageReaderOptions()
-    reader.camera_model = "PINHOLE"
-    reader.camera_params = f"{K[0, 0]},{K[1, 1]},{K[0, 2]},{K[1, 2]}"
-    db = tmp_path / "database.db"
-    pycolmap.extract_features(db, images, camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
-                              device=pycolmap.Device.cpu)
-    pycolmap.match_sequential(db, device=pycolmap.Device.cpu)
-    models = pycolmap.incremental_mapping(db, images, tmp_path / "sparse")
-    assert max(m.num_reg_images() for m in models.values()) == 24

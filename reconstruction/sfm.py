@@ -1,0 +1,350 @@
+"""Structure from motion of a drive with pycolmap: SIFT, matching suited to a forward-moving
+robot, incremental (or global) mapping, and a diagnosis of every frame that did not register.
+
+Pairs are chosen for a drive, not for a photo collection: each frame is matched with its
+``overlap`` successors (``match_sequential``), and *loop-closure* pairs are added between frames
+far apart in time that look alike. Those are found without a pretrained vocabulary tree (none
+can be downloaded here): a visual vocabulary is fitted on the drive's own SIFT descriptors
+(k-means), frames become tf-idf histograms, and each frame's most similar distant frames are
+matched and verified geometrically. Small drives are matched exhaustively.
+
+Outputs are in pycolmap's arbitrary SfM frame; :mod:`reconstruction.align` makes them metric
+and Z up.
+"""
+
+from __future__ import annotations
+
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import cv2
+import numpy as np
+import pycolmap
+
+
+class SfmError(RuntimeError):
+    """The drive could not be posed; the message says why and what to try."""
+
+
+@dataclass(frozen=True)
+class SfmConfig:
+    """Settings of feature extraction, matching and mapping."""
+
+    #: ``auto``: exhaustive matching below ``exhaustive_below`` frames, else sequential + loops.
+    matcher: Literal["auto", "sequential", "exhaustive"] = "auto"
+    exhaustive_below: int = 25
+    #: Successors each frame is matched with (sequential matching).
+    overlap: int = 10
+    #: Loop-closure candidates per frame (0 disables), among frames at least ``overlap`` apart.
+    loop_candidates: int = 3
+    mapper: Literal["incremental", "global"] = "incremental"
+    #: COLMAP camera model shared by all frames of the drive.
+    camera_model: str = "SIMPLE_RADIAL"
+    #: Known pinhole intrinsics (fx, fy, cx, cy) in pixels; None: estimated (self-calibration).
+    intrinsics: tuple[float, float, float, float] | None = None
+    #: Refine the intrinsics in bundle adjustment; None: only when they were not given (on
+    #: 7-Scenes, fixing the given K gives 2.3 cm ATE against 3.2 cm self-calibrated).
+    refine_intrinsics: bool | None = None
+    #: Images are downscaled for SIFT so that their longer side is at most this (pixels).
+    max_image_size: int = 1600
+    max_num_features: int = 8192
+    #: Seed of the loop-closure vocabulary. (The mapper is not seeded: a seed makes pycolmap
+    #: single-threaded, 2.8x slower on 7-Scenes.)
+    seed: int = 0
+
+
+@dataclass
+class SparseModel:
+    """A posed drive in pycolmap's SfM frame (arbitrary scale and orientation).
+
+    ``cam_from_world`` maps SfM-frame points to OpenCV camera coordinates. Point tracks are
+    flat arrays: observation k says point ``track_point[k]`` was seen in frame
+    ``track_frame[k]`` at pixel ``track_uv[k]`` (COLMAP convention, pixel centres at +0.5).
+    """
+
+    names: list[str]  #: every input frame, in drive order
+    cam_from_world: dict[int, np.ndarray]  #: frame index -> (3, 4), registered frames only
+    unregistered: dict[int, str]  #: frame index -> reason
+    camera_model: str
+    camera_params: list[float]
+    width: int
+    height: int
+    points: np.ndarray  #: (N, 3) float64, SfM frame
+    colors: np.ndarray  #: (N, 3) uint8 RGB
+    point_error: np.ndarray  #: (N,) mean reprojection error in pixels
+    track_point: np.ndarray  #: (M,) int64 row in ``points``
+    track_frame: np.ndarray  #: (M,) int64 frame index
+    track_uv: np.ndarray  #: (M, 2) float32 pixels
+    frame_error: dict[int, float]  #: frame index -> mean reprojection error (px) of its points
+    other_models: list[dict] = field(default_factory=list)  #: smaller models: frames, points
+    timings: dict[str, float] = field(default_factory=dict)
+    pairs: dict[str, int] = field(default_factory=dict)  #: pairs matched by kind
+
+
+def configure_logging(log_prefix: Path | None) -> None:
+    """Send pycolmap's (glog) messages to files ``log_prefix`` + date-time + pid instead of the
+    terminal (errors still reach the terminal); None: drop them."""
+    pycolmap.logging.alsologtostderr = False
+    pycolmap.logging.logtostderr = False
+    pycolmap.logging.stderrthreshold = 2
+    if log_prefix is not None:
+        log_prefix.parent.mkdir(parents=True, exist_ok=True)
+    # The INFO file holds every level; no separate WARNING / ERROR files.
+    pycolmap.logging.set_log_destination(pycolmap.logging.INFO, str(log_prefix) if log_prefix else "")
+    pycolmap.logging.set_log_destination(pycolmap.logging.WARNING, "")
+    pycolmap.logging.set_log_destination(pycolmap.logging.ERROR, "")
+
+
+def _reader_options(cfg: SfmConfig) -> pycolmap.ImageReaderOptions:
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = cfg.camera_model
+    if cfg.intrinsics is not None:
+        fx, fy, cx, cy = cfg.intrinsics
+        params = {
+            "SIMPLE_PINHOLE": [fx, cx, cy], "PINHOLE": [fx, fy, cx, cy], "SIMPLE_RADIAL": [fx, cx, cy, 0.0],
+            "RADIAL": [fx, cx, cy, 0.0, 0.0], "OPENCV": [fx, fy, cx, cy, 0.0, 0.0, 0.0, 0.0],
+        }.get(cfg.camera_model)
+        if params is None:
+            raise ValueError(f"known intrinsics are supported for SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL "
+                             f"and OPENCV, not {cfg.camera_model}")
+        reader.camera_params = ",".join(f"{p:.6f}" for p in params)
+    return reader
+
+
+def _image_ids(db_path: Path) -> dict[str, int]:
+    with pycolmap.Database.open(db_path) as db:
+        return {im.name: im.image_id for im in db.read_all_images()}
+
+
+def _loop_pairs(db_path: Path, names: list[str], cfg: SfmConfig) -> list[tuple[str, str]]:
+    """Loop-closure candidates: tf-idf similarity over a vocabulary fitted on this drive."""
+    from sklearn.cluster import MiniBatchKMeans
+
+    ids = _image_ids(db_path)
+    n = len(names)
+    if cfg.loop_candidates <= 0 or n <= 2 * cfg.overlap:
+        return []
+    rng = np.random.default_rng(cfg.seed)
+    with pycolmap.Database.open(db_path) as db:
+        descriptors = [db.read_descriptors(ids[name]).data.astype(np.float32) for name in names]
+    sample = np.concatenate([d[rng.choice(len(d), min(len(d), 200), replace=False)] for d in descriptors if len(d)])
+    if len(sample) < 1000:
+        return []
+    # 256 words fit in ~1.5 s for 50 frames on 2 cores; enough to rank frames for verification.
+    words = min(256, len(sample) // 20)
+    kmeans = MiniBatchKMeans(words, random_state=cfg.seed, n_init=1, batch_size=2048, max_iter=20).fit(sample)
+    hist = np.zeros((n, words), np.float32)
+    for i, d in enumerate(descriptors):
+        if len(d):
+            np.add.at(hist[i], kmeans.predict(d), 1.0)
+    idf = np.log(n / (1.0 + (hist > 0).sum(axis=0)))
+    tfidf = hist * idf
+    tfidf /= np.linalg.norm(tfidf, axis=1, keepdims=True) + 1e-9
+    sim = tfidf @ tfidf.T
+    pairs = set()
+    for i in range(n):
+        far = np.abs(np.arange(n) - i) > cfg.overlap
+        candidates = np.flatnonzero(far)
+        for j in candidates[np.argsort(-sim[i, candidates])[: cfg.loop_candidates]]:
+            pairs.add((min(i, int(j)), max(i, int(j))))
+    return [(names[i], names[j]) for i, j in sorted(pairs)]
+
+
+def run_sfm(image_dir: Path, names: list[str], work_dir: Path, cfg: SfmConfig = SfmConfig(),
+            progress: Callable[[str, int, int], None] | None = None) -> SparseModel:
+    """Pose the frames ``names`` (files in ``image_dir``, in drive order).
+
+    Work files (``database.db``, ``sparse/``) go to ``work_dir``; features and matches already
+    in its database are reused when ``work_dir/config.txt`` shows the same settings.
+
+    Args:
+        progress: called as ``progress(step, done, total)`` while mapping (frames registered).
+    Raises:
+        SfmError: when almost nothing registers, with the reason and what to try.
+    """
+    work_dir.mkdir(parents=True, exist_ok=True)
+    stamp = work_dir / "config.txt"
+    key = f"{cfg!r}\n{names!r}"
+    if not stamp.exists() or stamp.read_text() != key:
+        for p in ("database.db", "sparse"):
+            shutil.rmtree(work_dir / p, ignore_errors=True) if (work_dir / p).is_dir() else (work_dir / p).unlink(
+                missing_ok=True)
+        stamp.unlink(missing_ok=True)
+    db_path = work_dir / "database.db"
+    timings: dict[str, float] = {}
+    pairs: dict[str, int] = {}
+    t0 = time.perf_counter()
+    if not db_path.exists():
+        extraction = pycolmap.FeatureExtractionOptions()
+        extraction.max_image_size = cfg.max_image_size
+        extraction.sift.max_num_features = cfg.max_num_features
+        if progress:
+            progress("features", 0, len(names))
+        pycolmap.extract_features(db_path, image_dir, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
+                                  reader_options=_reader_options(cfg), extraction_options=extraction,
+                                  device=pycolmap.Device.cpu)
+        timings["extract_s"] = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        exhaustive = cfg.matcher == "exhaustive" or (cfg.matcher == "auto" and len(names) < cfg.exhaustive_below)
+        if progress:
+            progress("matching", 0, len(names))
+        if exhaustive:
+            pycolmap.match_exhaustive(db_path, device=pycolmap.Device.cpu)
+            pairs["exhaustive"] = len(names) * (len(names) - 1) // 2
+        else:
+            seq = pycolmap.SequentialPairingOptions()
+            seq.overlap = cfg.overlap
+            seq.quadratic_overlap = True
+            pycolmap.match_sequential(db_path, pairing_options=seq, device=pycolmap.Device.cpu)
+            loops = _loop_pairs(db_path, names, cfg)
+            if loops:
+                pair_file = work_dir / "loop_pairs.txt"
+                pair_file.write_text("".join(f"{a} {b}\n" for a, b in loops))
+                imported = pycolmap.ImportedPairingOptions()
+                imported.match_list_path = str(pair_file)
+                pycolmap.match_image_pairs(db_path, pairing_options=imported, device=pycolmap.Device.cpu)
+            pairs["loop_candidates"] = len(loops)
+        timings["match_s"] = time.perf_counter() - t1
+        stamp.write_text(key)
+    t2 = time.perf_counter()
+    models = _map(db_path, image_dir, work_dir / "sparse", cfg, names, progress)
+    timings["map_s"] = time.perf_counter() - t2
+    model = _to_sparse_model(db_path, image_dir, names, models, cfg)
+    model.timings, model.pairs = timings, pairs
+    return model
+
+
+def _map(db_path: Path, image_dir: Path, out: Path, cfg: SfmConfig, names: list[str],
+         progress: Callable[[str, int, int], None] | None) -> dict[int, pycolmap.Reconstruction]:
+    shutil.rmtree(out, ignore_errors=True)
+    out.mkdir(parents=True)
+    if cfg.mapper == "global":
+        opts = pycolmap.GlobalPipelineOptions()
+        if progress:
+            progress("mapping (global)", 0, len(names))
+        return pycolmap.global_mapping(db_path, image_dir, out, opts)
+    opts = pycolmap.IncrementalPipelineOptions()
+    refine = cfg.intrinsics is None if cfg.refine_intrinsics is None else cfg.refine_intrinsics
+    opts.ba_refine_focal_length = refine
+    opts.ba_refine_extra_params = refine
+    registered = [0]
+
+    def next_image() -> None:
+        registered[0] += 1
+        if progress:
+            progress("mapping", registered[0], len(names))
+
+    return pycolmap.incremental_mapping(db_path, image_dir, out, opts, initial_image_pair_callback=next_image,
+                                        next_image_callback=next_image)
+
+
+def _diagnose(db_path: Path, image_dir: Path, names: list[str], in_other: dict[str, int]) -> dict[str, str]:
+    """Why each frame did not register: few features, too dark, no overlap, or a smaller model."""
+    ids = _image_ids(db_path)
+    out = {}
+    with pycolmap.Database.open(db_path) as db:
+        verified: dict[int, int] = {}
+        for pair_id, geometry in zip(*db.read_two_view_geometries()):
+            if len(geometry.inlier_matches) < 15:
+                continue
+            a, b = pycolmap.pair_id_to_image_pair(pair_id)
+            verified[a] = verified.get(a, 0) + 1
+            verified[b] = verified.get(b, 0) + 1
+        for name in names:
+            iid = ids.get(name)
+            if iid is None:
+                out[name] = "not read by pycolmap (unreadable image)"
+                continue
+            n_kp = db.num_keypoints_for_image(iid)
+            if name in in_other:
+                out[name] = f"registered only in a separate, smaller model of {in_other[name]} frames (the drive " \
+                            f"broke into disconnected parts there)"
+            elif n_kp < 100:
+                grey = cv2.imread(str(image_dir / name), cv2.IMREAD_GRAYSCALE)
+                dark = grey is not None and float(grey.mean()) < 35
+                out[name] = f"too few features ({n_kp})" + (", image too dark" if dark else
+                                                             ", image blurred or textureless")
+            elif verified.get(iid, 0) == 0:
+                out[name] = f"no verified overlap with any other frame ({n_kp} features)"
+            else:
+                out[name] = f"overlaps {verified[iid]} frames but its pose could not be estimated"
+    return out
+
+
+def _to_sparse_model(db_path: Path, image_dir: Path, names: list[str], models: dict[int, pycolmap.Reconstruction],
+                     cfg: SfmConfig) -> SparseModel:
+    index = {name: i for i, name in enumerate(names)}
+    ranked = sorted(models.values(), key=lambda m: (m.num_reg_images(), m.num_points3D()), reverse=True)
+    best = ranked[0] if ranked else None
+    others = ranked[1:]
+    in_other: dict[str, int] = {}
+    for m in others:
+        for im in m.images.values():
+            if best is None or not _has(best, im.name):
+                in_other.setdefault(im.name, m.num_reg_images())
+    cam_from_world: dict[int, np.ndarray] = {}
+    if best is not None:
+        for im in best.images.values():
+            if im.has_pose:
+                cam_from_world[index[im.name]] = im.cam_from_world().matrix()
+    missing = [n for n in names if index[n] not in cam_from_world]
+    reasons = _diagnose(db_path, image_dir, missing, in_other) if missing else {}
+    unregistered = {index[n]: reasons[n] for n in missing}
+    registered_fraction = len(cam_from_world) / max(1, len(names))
+    if best is None or len(cam_from_world) < 3 or registered_fraction < 0.3:
+        raise SfmError(_failure_message(names, unregistered, len(cam_from_world)))
+    camera = next(iter(best.cameras.values()))
+    pts, cols, errs, tp, tf, tuv = [], [], [], [], [], []
+    frame_err: dict[int, list[float]] = {}
+    name_of_image = {im.image_id: im.name for im in best.images.values()}
+    keypoints = {im.image_id: np.array([p.xy for p in im.points2D]) for im in best.images.values()}
+    for row, (pid, p) in enumerate(best.points3D.items()):
+        pts.append(p.xyz)
+        cols.append(p.color)
+        errs.append(p.error)
+        for el in p.track.elements:
+            fi = index[name_of_image[el.image_id]]
+            tp.append(row)
+            tf.append(fi)
+            tuv.append(keypoints[el.image_id][el.point2D_idx])
+            frame_err.setdefault(fi, []).append(p.error)
+    return SparseModel(
+        names=names, cam_from_world=cam_from_world, unregistered=unregistered, camera_model=camera.model.name,
+        camera_params=[float(x) for x in camera.params], width=int(camera.width), height=int(camera.height),
+        points=np.asarray(pts, np.float64).reshape(-1, 3), colors=np.asarray(cols, np.uint8).reshape(-1, 3),
+        point_error=np.asarray(errs, np.float64), track_point=np.asarray(tp, np.int64),
+        track_frame=np.asarray(tf, np.int64), track_uv=np.asarray(tuv, np.float32).reshape(-1, 2),
+        frame_error={k: float(np.mean(v)) for k, v in frame_err.items()},
+        other_models=[{"frames": m.num_reg_images(), "points": m.num_points3D()} for m in others])
+
+
+def _has(model: pycolmap.Reconstruction, name: str) -> bool:
+    im = model.find_image_with_name(name)
+    return im is not None and im.has_pose
+
+
+def _failure_message(names: list[str], unregistered: dict[int, str], n_registered: int) -> str:
+    reasons = list(unregistered.values())
+    few = sum("too few features" in r for r in reasons)
+    dark = sum("too dark" in r for r in reasons)
+    lonely = sum("no verified overlap" in r for r in reasons)
+    split = sum("separate, smaller model" in r for r in reasons)
+    why = []
+    if dark:
+        why.append(f"{dark} frames are too dark: record with more light or a longer exposure")
+    if few - dark:
+        why.append(f"{few - dark} frames have too few features (blur or plain surfaces): drive slower, "
+                   f"avoid pointing at blank walls")
+    if lonely:
+        why.append(f"{lonely} frames share no verified overlap with any other: extract frames at a higher rate "
+                   f"(`mapreview ingest --fps`), or turn more slowly")
+    if split:
+        why.append(f"{split} frames fell into separate smaller models: the drive has gaps; ingest at a higher rate")
+    if not why:
+        why.append("frames overlap but their poses could not be estimated: check that the frames are one drive in "
+                   "order, from one camera")
+    return f"only {n_registered} of {len(names)} frames could be posed. " + "; ".join(why)

@@ -1,0 +1,101 @@
+"""Gravity and scale alignment on exact synthetic geometry."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from data.demo_drive import camera_pose
+from reconstruction.align import AlignConfig, align, camera_centers, camera_up, transform_cameras, transform_points
+from reconstruction.pose_metrics import ate_rmse, relative_rotation_error_deg, rotation_angle_deg, umeyama
+
+
+def _random_similarity(rng: np.random.Generator) -> tuple[float, np.ndarray, np.ndarray]:
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    w, x, y, z = q
+    R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                  [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                  [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    return float(rng.uniform(0.05, 5.0)), R, rng.normal(size=3) * 3
+
+
+def _scene(pitch_deg: float, turn: bool, height: float = 0.3, n: int = 30, seed: int = 0):
+    """Cameras driving (or carried) over a floor with some wall points; world frame Z up."""
+    rng = np.random.default_rng(seed)
+    cams = []
+    for i in range(n):
+        heading = (math.pi / 2) * i / (n - 1) if turn else 0.0
+        pos = np.array([0.3 * i * math.cos(heading / 2), 0.3 * i * math.sin(heading / 2)])
+        cams.append(camera_pose(pos, heading, height, pitch_deg, rng.normal(0, 0.3))[:3])
+    floor = np.c_[rng.uniform(-2, 12, (3000, 2)), rng.normal(0, 0.001, 3000)]
+    wall = np.c_[rng.uniform(-2, 12, 800), np.full(800, 1.5), rng.uniform(0, 2.5, 800)]
+    return np.stack(cams), np.vstack([floor, wall])
+
+
+def _to_sfm(cams: np.ndarray, points: np.ndarray, s: float, R: np.ndarray, t: np.ndarray):
+    """Express a metric world scene in an SfM frame: x_sfm = s R x_world + t."""
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = s * R, t
+    return transform_cameras(cams, T), transform_points(points, T)
+
+
+@pytest.mark.parametrize("pitch, turn", [(4.0, True), (4.0, False), (30.0, True)])
+def test_align_recovers_up_scale_and_floor(pitch, turn):
+    rng = np.random.default_rng(1)
+    cams, points = _scene(pitch, turn)
+    s, R, t = _random_similarity(rng)
+    cams_sfm, points_sfm = _to_sfm(cams, points, s, R, t)
+    a = align(cams_sfm, points_sfm, cfg=AlignConfig(camera_height_m=0.3))
+    assert a.up_source == "floor_plane" and a.scale_source == "camera_height"
+    assert a.scale * s == pytest.approx(1.0, rel=0.005)
+    world = transform_points(points_sfm, a.world_from_sfm)
+    assert np.abs(np.median(world[:3000, 2])) < 0.001  # the floor is z = 0
+    cams_world = transform_cameras(cams_sfm, a.world_from_sfm)
+    assert np.allclose(camera_centers(cams_world)[:, 2], 0.3, atol=0.003)
+    # Up is the true up: the recovered world differs from the truth by a yaw and a shift only.
+    true_to_recovered = np.transpose(cams_world[:, :, :3], (0, 2, 1)) @ cams[:, :, :3]
+    tilt = np.degrees(np.arccos(np.clip(true_to_recovered[:, 2, 2], -1, 1)))
+    assert tilt.max() < 0.2
+    assert a.scale_uncertainty is not None and a.scale_uncertainty < 0.01
+
+
+def test_camera_up_ignores_pitch():
+    cams, _ = _scene(30.0, True)
+    assert np.degrees(np.arccos(camera_up(cams) @ [0, 0, 1])) < 1.0
+    straight, _ = _scene(4.0, False)
+    assert np.degrees(np.arccos(camera_up(straight) @ [0, 0, 1])) < 5.0
+
+
+def test_scale_from_speed_and_from_user():
+    cams, points = _scene(4.0, False)
+    s, R, t = _random_similarity(np.random.default_rng(3))
+    cams_sfm, points_sfm = _to_sfm(cams, points, s, R, t)
+    times = np.arange(len(cams)) * 0.6  # 0.3 m every 0.6 s: 0.5 m/s
+    a = align(cams_sfm, points_sfm, times, AlignConfig(camera_height_m=None, speed_m_s=0.5))
+    assert a.scale_source == "speed" and a.scale * s == pytest.approx(1.0, rel=0.001)
+    u = align(cams_sfm, points_sfm, times, AlignConfig(scale_factor=2.0))
+    assert u.scale_source == "user" and u.scale == 2.0
+    n = align(cams_sfm, points_sfm, None, AlignConfig(camera_height_m=None))
+    assert n.scale_source == "none" and n.scale_uncertainty is None
+
+
+def test_no_floor_falls_back_to_camera_up():
+    cams, points = _scene(4.0, True)
+    walls_only = points[3000:]
+    a = align(cams, walls_only, cfg=AlignConfig(camera_height_m=0.3))
+    assert a.up_source == "camera_up" and a.scale_source == "none"
+
+
+def test_pose_metrics():
+    rng = np.random.default_rng(0)
+    gt = rng.normal(size=(20, 3))
+    s, R, t = _random_similarity(rng)
+    est = (gt - t) @ R / s  # gt = s R est + t
+    ate, (s2, R2, t2) = ate_rmse(est, gt)
+    assert ate < 1e-9 and s2 == pytest.approx(s) and np.allclose(R2, R)
+    cams, _ = _scene(4.0, True)
+    assert relative_rotation_error_deg(cams, cams) < 1e-6
+    assert rotation_angle_deg(np.eye(3)) == pytest.approx(0.0)
