@@ -1,0 +1,71 @@
+"""`mapreview demo` end to end, as the README runs it: both versions generated, ingested and
+posed, with the poses checked against the generator's exact ground truth."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from backend.cli import main
+from backend.workspace import Workspace
+from reconstruction.align import camera_centers
+from reconstruction.pose_metrics import ate_rmse
+
+
+def _poses(ws, version):
+    store = Workspace(ws).store()
+    with store.reader() as con:
+        vid = store.require_version(con, "demo", version)
+        frames = con.execute("SELECT registered, cam_from_world, num_points FROM frames WHERE version_id = ? "
+                             "ORDER BY idx", [vid]).fetchall()
+        rec = con.execute("SELECT points, alignment FROM reconstructions WHERE version_id = ?", [vid]).fetchone()
+        tracks = con.execute("SELECT count(*), count(DISTINCT point_id) FROM point_tracks WHERE version_id = ?",
+                             [vid]).fetchone()
+    return frames, rec[0], json.loads(rec[1]), tracks
+
+
+@pytest.mark.slow
+def test_demo_end_to_end(tmp_path, capsys):
+    ws = tmp_path / "ws"
+    cmd = [sys.executable, "-m", "backend.cli", "--workspace", str(ws), "demo", "--no-view"]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr
+    assert "stages done: ingest, pose" in out.stdout
+    again = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0 and "rendering" not in again.stderr  # nothing re-rendered or re-run
+
+    assert main(["--workspace", str(ws), "status", "--json", str(tmp_path / "status.json")]) == 0
+    status = json.loads((tmp_path / "status.json").read_text())
+    (site,) = status["sites"]
+    assert site["name"] == "demo" and [v["name"] for v in site["versions"]] == ["v1", "v2"]
+    for v in site["versions"]:
+        assert {"name", "frames", "registered", "stages_done"} <= set(v)
+        assert v["frames"] == 48 and v["registered"] == 48 and v["stages_done"] == ["ingest", "pose"]
+    store = Workspace(ws).store()
+    with store.reader() as con:
+        assert con.execute("SELECT stage, count(*) FROM runs WHERE status = 'done' GROUP BY 1 ORDER BY 1"
+                           ).fetchall() == [("ingest", 2), ("pose", 2)]
+
+    for version in ("v1", "v2"):
+        frames, n_points, alignment, (n_obs, n_tracked) = _poses(ws, version)
+        truth = ws / "sources" / "demo" / version
+        gt_world_from_cam = np.array([np.loadtxt(truth / f"frame-{i:06d}.pose.txt") for i in range(48)])
+        est = np.array([np.reshape(f[1], (3, 4)) for f in frames])
+        gt = gt_world_from_cam[:, :3, 3]
+        length = np.linalg.norm(np.diff(gt, axis=0), axis=1).sum()
+        ate, (s, _, _) = ate_rmse(camera_centers(est), gt)
+        assert ate < 0.01 * length  # issue 3: ATE <= 1 % of the trajectory length
+        assert abs(s - 1) < 0.03  # metric from the 0.3 m camera height, within 3 %
+        assert alignment["scale_source"] == "camera_height" and alignment["up_source"] == "floor_plane"
+        # Z up, floor at z = 0: the cameras are at the mount's height and their rotations
+        # differ from the truth only by a yaw (floor normal within 1 degree).
+        assert np.allclose(camera_centers(est)[:, 2], 0.3, atol=0.015)
+        true_to_est = np.transpose(est[:, :, :3], (0, 2, 1)) @ np.linalg.inv(gt_world_from_cam)[:, :3, :3]
+        assert np.degrees(np.arccos(np.clip(true_to_est[:, 2, 2], -1, 1))).max() < 1.0
+        assert n_points > 3000 and n_tracked == n_points and n_obs > 2 * n_points
+        assert all(f[2] > 50 for f in frames)
+        assert list((ws / "sites" / "demo" / version / "colmap").glob("pycolmap.log.*"))
