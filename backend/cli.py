@@ -27,6 +27,16 @@ def _size(text: str) -> tuple[int, int]:
     return w, h
 
 
+def _intrinsics(text: str) -> tuple[float, float, float, float]:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 4 or values[0] <= 0 or values[1] <= 0:
+        raise argparse.ArgumentTypeError(f"expected FX,FY,CX,CY in pixels, e.g. 525,525,320,240, got {text!r}")
+    return values  # type: ignore[return-value]
+
+
 def _drive_config(args: argparse.Namespace):
     from data.demo_drive import DriveConfig
 
@@ -89,7 +99,10 @@ def _pose_config(args: argparse.Namespace, camera_height_default: float | None):
 
     cfg = PoseConfig()
     height = camera_height_default if args.camera_height is None else args.camera_height
-    return replace(cfg, sfm=replace(cfg.sfm, mapper=args.mapper, matcher=args.matcher),
+    sfm = replace(cfg.sfm, mapper=args.mapper, matcher=args.matcher)
+    if args.intrinsics is not None:
+        sfm = replace(sfm, intrinsics=args.intrinsics, camera_model="PINHOLE")
+    return replace(cfg, sfm=sfm,
                    align=replace(cfg.align, camera_height_m=None if height == 0 else height, speed_m_s=args.speed,
                                  scale_factor=args.scale_factor))
 
@@ -190,6 +203,9 @@ def build_parser() -> argparse.ArgumentParser:
                             "(eval: the demo drive's own, else unknown)")
         p.add_argument("--speed", type=float, metavar="M_S", help="robot speed for metric scale, with timestamps")
         p.add_argument("--scale-factor", type=float, metavar="F", help="metres per SfM unit (overrides the others)")
+        p.add_argument("--intrinsics", type=_intrinsics, metavar="FX,FY,CX,CY",
+                       help="known pinhole intrinsics in pixels (default: camera-intrinsics.txt beside the frames, "
+                            "else self-calibrated)")
         p.add_argument("--mapper", choices=("incremental", "global"), default="incremental")
         p.add_argument("--matcher", choices=("auto", "sequential", "exhaustive"), default="auto")
 

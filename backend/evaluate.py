@@ -76,7 +76,9 @@ def eval_poses(folder: Path, cfg: PoseConfig = PoseConfig(), *, stride: int = 1,
 
     Returns:
         The DESIGN.md keys ``frames``, ``registered_fraction``, ``ate_rmse_m`` (after Sim(3)),
-        ``rre_deg``, ``gravity_error_deg``, ``scale_error``, ``seconds_per_frame``, and details.
+        ``rre_deg``, ``gravity_error_deg`` (median over frames of the angle between the estimated
+        and the true up direction in the camera's axes), ``scale_error``, ``seconds_per_frame``,
+        and details.
     """
     seq = read_sequence(folder, stride, limit)
     if cfg.sfm.intrinsics is None:
@@ -107,19 +109,25 @@ def eval_poses(folder: Path, cfg: PoseConfig = PoseConfig(), *, stride: int = 1,
     cams = transform_cameras(cams_sfm, alignment.world_from_sfm)
     gt_world_from_cam = seq.world_from_cam[order]
     gt_cam_from_world = np.linalg.inv(gt_world_from_cam)
-    ate, (s, R, _) = ate_rmse(camera_centers(cams), gt_world_from_cam[:, :3, 3])
+    ate, (s, _, _) = ate_rmse(camera_centers(cams), gt_world_from_cam[:, :3, 3])
     length = float(np.linalg.norm(np.diff(gt_world_from_cam[:, :3, 3], axis=0), axis=1).sum())
-    gravity_error = None
+    gravity_error = per_frame = None
     if seq.gravity is not None:
-        up_in_gt = R @ np.array([0.0, 0.0, 1.0])
-        gravity_error = float(np.degrees(np.arccos(np.clip(up_in_gt @ -seq.gravity, -1, 1))))
+        # Per frame, in the camera's own axes (the vertical vanishing direction): independent of
+        # the Sim(3) fit, whose rotation a short camera path constrains only loosely.
+        up_est = cams[:, :3, :3] @ np.array([0.0, 0.0, 1.0])
+        up_gt = gt_cam_from_world[:, :3, :3] @ -seq.gravity
+        per_frame = np.degrees(np.arccos(np.clip(np.sum(up_est * up_gt, axis=1), -1, 1)))
+        gravity_error = float(np.median(per_frame))
     metric = alignment.scale_source != "none"
     return {
         "dataset": str(folder), "frames": len(seq.names), "registered": len(order),
         "registered_fraction": len(order) / len(seq.names), "ate_rmse_m": ate,
         "ate_fraction_of_length": ate / length if length > 0 else None, "trajectory_length_m": length,
         "rre_deg": relative_rotation_error_deg(cams, gt_cam_from_world),
-        "gravity_error_deg": gravity_error, "scale_error": abs(s - 1.0) if metric else None,
+        "gravity_error_deg": gravity_error,
+        "gravity_error_max_deg": float(per_frame.max()) if per_frame is not None else None,
+        "scale_error": abs(s - 1.0) if metric else None,
         "scale_source": alignment.scale_source, "scale_uncertainty": alignment.scale_uncertainty,
         "up_source": alignment.up_source, "other_models": model.other_models,
         "unregistered": {seq.names[i]: r for i, r in model.unregistered.items()},
@@ -139,7 +147,8 @@ def format_poses(result: dict) -> str:
         ("ATE RMSE after Sim(3)", f"{result['ate_rmse_m'] * 100:.2f} cm "
                                   f"({f(result['ate_fraction_of_length'], '.2%')} of {result['trajectory_length_m']:.2f} m)"),
         ("relative rotation error", f"{result['rre_deg']:.3f} deg"),
-        ("gravity (up) error", f(result["gravity_error_deg"], ".2f") + " deg"),
+        ("up error per frame", f(result["gravity_error_deg"], ".2f") + " deg median, "
+                               + f(result["gravity_error_max_deg"], ".2f") + " deg max"),
         ("scale error", f(result["scale_error"], ".2%") + f" (scale from {result['scale_source']})"),
         ("seconds per frame", f"{result['seconds_per_frame']:.2f}"),
     ]

@@ -65,9 +65,11 @@ def test_global_mapper_option(tmp_path, small_drive):
     ws = tmp_path / "ws"
     assert main(["--workspace", str(ws), "ingest", "d", "v1", str(small_drive / "v1"), "--fps", "0",
                  "--max-frames", "20"]) == 0
-    assert main(["--workspace", str(ws), "process", "d", "v1", "--mapper", "global"]) == 0
+    assert main(["--workspace", str(ws), "process", "d", "v1", "--mapper", "global",
+                 "--intrinsics", "250,250,160,120"]) == 0
     frames, rec = _posed(ws, "d", "v1")
     assert rec["registered"] == 20 and all(f[2] for f in frames)
     store = Workspace(ws).store()
     with store.reader() as con:
-        assert store.last_run(con, "d", "v1", "pose")["config"]["sfm"]["mapper"] == "global"
+        sfm = store.last_run(con, "d", "v1", "pose")["config"]["sfm"]
+    assert sfm["mapper"] == "global" and sfm["intrinsics"] == [250, 250, 160, 120]
