@@ -212,6 +212,7 @@ def run_sfm(image_dir: Path, names: list[str], work_dir: Path, cfg: SfmConfig = 
         stamp.write_text(key)
     t2 = time.perf_counter()
     models = _map(db_path, image_dir, work_dir / "sparse", cfg, names, progress)
+    models = _complete(db_path, image_dir, work_dir, models, len(names))
     timings["map_s"] = time.perf_counter() - t2
     model = _to_sparse_model(db_path, image_dir, names, models, cfg)
     model.timings, model.pairs = timings, pairs
@@ -240,6 +241,40 @@ def _map(db_path: Path, image_dir: Path, out: Path, cfg: SfmConfig, names: list[
 
     return pycolmap.incremental_mapping(db_path, image_dir, out, opts, initial_image_pair_callback=next_image,
                                         next_image_callback=next_image)
+
+
+def _complete(db_path: Path, image_dir: Path, work_dir: Path, models: dict[int, pycolmap.Reconstruction],
+              n_frames: int) -> dict[int, pycolmap.Reconstruction]:
+    """Register what the mapper left out into its largest model, with relaxed pose thresholds.
+
+    The mapper starts a new model when a frame fails its (strict) registration test, and the
+    drive splits into parts that overlap but never join. Continuing from the largest model,
+    accepting poses with 15 inliers at a 15 % ratio, joins them (the demo drive's v2 at
+    320x240: 43 + 25 frames became 48 of 48 in 1 s). Kept only when it registers more.
+    """
+    if not models:
+        return models
+    best_key = max(models, key=lambda k: models[k].num_reg_images())
+    if models[best_key].num_reg_images() == n_frames:
+        return models
+    opts = pycolmap.IncrementalPipelineOptions()
+    opts.multiple_models = False
+    opts.mapper.abs_pose_min_num_inliers = 15
+    opts.mapper.abs_pose_min_inlier_ratio = 0.15
+    out = work_dir / "sparse-completed"
+    shutil.rmtree(out, ignore_errors=True)
+    out.mkdir()
+    completed = pycolmap.incremental_mapping(db_path, image_dir, out, opts,
+                                             input_path=work_dir / "sparse" / str(best_key))
+    if not completed:
+        return models
+    joined = max(completed.values(), key=lambda m: m.num_reg_images())
+    if joined.num_reg_images() <= models[best_key].num_reg_images():
+        return models
+    # The joined model replaces the largest; partial models it absorbed are dropped.
+    others = {k: m for k, m in models.items()
+              if k != best_key and any(not _has(joined, im.name) for im in m.images.values())}
+    return {**others, best_key: joined}
 
 
 def _diagnose(db_path: Path, image_dir: Path, names: list[str], in_other: dict[str, int]) -> dict[str, str]:

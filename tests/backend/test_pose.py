@@ -73,3 +73,14 @@ def test_global_mapper_option(tmp_path, small_drive):
     with store.reader() as con:
         sfm = store.last_run(con, "d", "v1", "pose")["config"]["sfm"]
     assert sfm["mapper"] == "global" and sfm["intrinsics"] == [250, 250, 160, 120]
+
+
+def test_low_resolution_drive_registers_every_frame(tmp_path, small_drive):
+    # At 320x240 the mapper tends to split v2 of the demo drive at the turn (43 + 25 frames);
+    # continuing from the largest model with relaxed pose thresholds joins the parts.
+    ws = tmp_path / "ws"
+    assert main(["--workspace", str(ws), "ingest", "d", "v2", str(small_drive / "v2"), "--fps", "0"]) == 0
+    assert main(["--workspace", str(ws), "process", "d", "v2"]) == 0
+    frames, rec = _posed(ws, "d", "v2")
+    # Mapping is multi-threaded and not bit-repeatable: allow a straggler, not a split.
+    assert rec["registered"] >= 46 and all(m["frames"] < 3 for m in rec["other_models"])
