@@ -170,9 +170,7 @@ def run_sfm(image_dir: Path, names: list[str], work_dir: Path, cfg: SfmConfig = 
     stamp = work_dir / "config.txt"
     key = f"{cfg!r}\n{names!r}"
     if not stamp.exists() or stamp.read_text() != key:
-        for p in ("database.db", "sparse"):
-            shutil.rmtree(work_dir / p, ignore_errors=True) if (work_dir / p).is_dir() else (work_dir / p).unlink(
-                missing_ok=True)
+        (work_dir / "database.db").unlink(missing_ok=True)
         stamp.unlink(missing_ok=True)
     db_path = work_dir / "database.db"
     timings: dict[str, float] = {}
@@ -214,7 +212,7 @@ def run_sfm(image_dir: Path, names: list[str], work_dir: Path, cfg: SfmConfig = 
     models = _map(db_path, image_dir, work_dir / "sparse", cfg, names, progress)
     models = _complete(db_path, image_dir, work_dir, models, len(names))
     timings["map_s"] = time.perf_counter() - t2
-    model = _to_sparse_model(db_path, image_dir, names, models, cfg)
+    model = _to_sparse_model(db_path, image_dir, names, models)
     model.timings, model.pairs = timings, pairs
     return model
 
@@ -271,10 +269,7 @@ def _complete(db_path: Path, image_dir: Path, work_dir: Path, models: dict[int, 
     joined = max(completed.values(), key=lambda m: m.num_reg_images())
     if joined.num_reg_images() <= models[best_key].num_reg_images():
         return models
-    # The joined model replaces the largest; partial models it absorbed are dropped.
-    others = {k: m for k, m in models.items()
-              if k != best_key and any(not _has(joined, im.name) for im in m.images.values())}
-    return {**others, best_key: joined}
+    return {**models, best_key: joined}  # the joined model replaces the largest
 
 
 def _diagnose(db_path: Path, image_dir: Path, names: list[str], in_other: dict[str, int]) -> dict[str, str]:
@@ -310,12 +305,13 @@ def _diagnose(db_path: Path, image_dir: Path, names: list[str], in_other: dict[s
     return out
 
 
-def _to_sparse_model(db_path: Path, image_dir: Path, names: list[str], models: dict[int, pycolmap.Reconstruction],
-                     cfg: SfmConfig) -> SparseModel:
+def _to_sparse_model(db_path: Path, image_dir: Path, names: list[str], models: dict[int, pycolmap.Reconstruction]
+                     ) -> SparseModel:
     index = {name: i for i, name in enumerate(names)}
     ranked = sorted(models.values(), key=lambda m: (m.num_reg_images(), m.num_points3D()), reverse=True)
     best = ranked[0] if ranked else None
-    others = ranked[1:]
+    # Smaller models whose frames are all in the largest one add nothing (overlapping or joined).
+    others = [m for m in ranked[1:] if any(not _has(best, im.name) for im in m.images.values())]
     in_other: dict[str, int] = {}
     for m in others:
         for im in m.images.values():

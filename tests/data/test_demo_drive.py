@@ -44,7 +44,7 @@ def test_same_seed_same_drive_other_seed_other_textures(tmp_path):
     cfg = DriveConfig(frames=3, width=96, height=72, workers=1)
     a = generate_version(cfg, "v1", tmp_path / "a")
     b = generate_version(cfg, "v1", tmp_path / "b")
-    c = generate_version(DriveConfig(**{**cfg.__dict__, "seed": cfg.seed + 1}), "v1", tmp_path / "c")
+    generate_version(DriveConfig(**{**cfg.__dict__, "seed": cfg.seed + 1}), "v1", tmp_path / "c")
     for i in range(3):
         for kind in ("color", "depth", "label"):
             name = f"frame-{i:06d}.{kind}.png"

@@ -9,7 +9,7 @@ import pytest
 
 from data.demo_drive import camera_pose
 from reconstruction.align import AlignConfig, align, camera_centers, camera_up, transform_cameras, transform_points
-from reconstruction.pose_metrics import ate_rmse, relative_rotation_error_deg, rotation_angle_deg, umeyama
+from reconstruction.pose_metrics import ate_rmse, relative_rotation_error_deg, rotation_angle_deg
 
 
 def _random_similarity(rng: np.random.Generator) -> tuple[float, np.ndarray, np.ndarray]:
