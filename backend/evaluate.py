@@ -19,9 +19,10 @@ import numpy as np
 
 from backend.errors import MapreviewError
 from backend.pose import PoseConfig, read_intrinsics
-from reconstruction.align import align, camera_centers, transform_cameras
+from reconstruction.align import camera_centers
 from reconstruction.pose_metrics import ate_rmse, relative_rotation_error_deg
-from reconstruction.sfm import SfmError, configure_logging, run_sfm
+from reconstruction.posing import pose_drive
+from reconstruction.sfm import SfmError, configure_logging
 
 _COLOR = re.compile(r"^(frame-\d+)\.color\.(jpg|jpeg|png)$", re.IGNORECASE)
 
@@ -95,18 +96,16 @@ def eval_poses(folder: Path, cfg: PoseConfig = PoseConfig(), *, stride: int = 1,
                 link.symlink_to((seq.folder / name).resolve())
         configure_logging(work / "pycolmap.log.")
         t0 = time.perf_counter()
-        try:
-            model = run_sfm(images, seq.names, work / "sfm", cfg.sfm)
-        except SfmError as exc:
-            raise MapreviewError(f"{folder}: {exc}") from None
-        order = sorted(model.cam_from_world)
-        cams_sfm = np.stack([model.cam_from_world[i] for i in order])
         timestamps = None
         if seq.drive is not None:
-            timestamps = np.array([seq.drive["frames"][i]["timestamp"] for i in order])
-        alignment = align(cams_sfm, model.points, timestamps, cfg.align)
+            times = {f["color"]: f["timestamp"] for f in seq.drive["frames"]}
+            timestamps = [times.get(name) for name in seq.names]
+        try:
+            posed = pose_drive(images, seq.names, work / "sfm", cfg.sfm, cfg.align, timestamps)
+        except SfmError as exc:
+            raise MapreviewError(f"{folder}: {exc}") from None
         seconds = time.perf_counter() - t0
-    cams = transform_cameras(cams_sfm, alignment.world_from_sfm)
+    model, alignment, order, cams = posed.model, posed.alignment, posed.registered, posed.cam_from_world
     gt_world_from_cam = seq.world_from_cam[order]
     gt_cam_from_world = np.linalg.inv(gt_world_from_cam)
     ate, (s, _, _) = ate_rmse(camera_centers(cams), gt_world_from_cam[:, :3, 3])

@@ -18,8 +18,9 @@ import numpy as np
 
 from backend.errors import MapreviewError
 from backend.stage import Stage, StageContext, config_dict
-from reconstruction.align import AlignConfig, align, transform_cameras, transform_points
-from reconstruction.sfm import SfmConfig, SfmError, configure_logging, run_sfm
+from reconstruction.align import AlignConfig
+from reconstruction.posing import pose_drive
+from reconstruction.sfm import SfmConfig, SfmError, configure_logging
 
 
 @dataclass(frozen=True)
@@ -100,17 +101,12 @@ def run(ctx: StageContext) -> dict:
         bar.refresh()
 
     try:
-        model = run_sfm(image_dir, names, work, cfg.sfm, progress)
+        posed = pose_drive(image_dir, names, work, cfg.sfm, cfg.align, [r[2] for r in rows], progress)
     except SfmError as exc:
         raise MapreviewError(f"{ctx.site}/{ctx.version}: {exc} (pycolmap log: {work}/pycolmap.log.*)") from None
     finally:
         bar.close()
-    order = sorted(model.cam_from_world)
-    cams_sfm = np.stack([model.cam_from_world[i] for i in order])
-    times = np.array([rows[i][2] for i in order], float) if all(rows[i][2] is not None for i in order) else None
-    alignment = align(cams_sfm, model.points, times, cfg.align)
-    cams = transform_cameras(cams_sfm, alignment.world_from_sfm)
-    points = transform_points(model.points, alignment.world_from_sfm)
+    model, alignment, order, points = posed.model, posed.alignment, posed.registered, posed.points
     seconds = time.perf_counter() - t0
     for m in model.other_models:
         ctx.note(f"the mapper also built a separate model of {m['frames']} frames; kept the largest")
@@ -119,7 +115,7 @@ def run(ctx: StageContext) -> dict:
     if alignment.scale_source == "none":
         ctx.note("no metric scale: give the camera height (--camera-height), the robot speed (--speed) or a "
                  "factor (--scale-factor)")
-    per_frame = {i: c for i, c in zip(order, cams)}
+    per_frame = dict(zip(order, posed.cam_from_world))
     n_points = np.bincount(model.track_frame, minlength=len(names)) if len(model.track_frame) else np.zeros(len(names))
     track_length = np.bincount(model.track_point, minlength=len(points))
 
