@@ -112,6 +112,9 @@ def run(ctx: StageContext) -> dict:
         ctx.note(f"the mapper also built a separate model of {m['frames']} frames; kept the largest")
     for i, reason in model.unregistered.items():
         ctx.note(f"frame {i} ({names[i]}) not registered: {reason}")
+    if alignment.scale_uncertainty is not None and alignment.scale_uncertainty > 0.01:
+        ctx.note(f"the metric scale is uncertain ({alignment.scale_uncertainty:.1%} from {alignment.scale_source}): "
+                 f"the camera heights above the floor found vary; a denser drive (higher --fps) helps")
     if alignment.scale_source == "none":
         ctx.note("no metric scale: give the camera height (--camera-height), the robot speed (--speed) or a "
                  "factor (--scale-factor)")
