@@ -20,6 +20,7 @@ import cv2
 import duckdb
 
 from backend.errors import MapreviewError
+from backend.pose import POSE_TABLES
 from backend.stage import Stage, StageContext, config_dict
 from reconstruction.frames import (
     IMAGE_SUFFIXES, Candidate, FrameSourceError, Skipped, reject_blurred, scan_image_folder,
@@ -28,7 +29,7 @@ from reconstruction.frames import (
 
 _FRAMES_PREFIX = "frames-"
 #: Tables of results computed from a version's frames: replaced frames invalidate them.
-DERIVED_TABLES = ("detections", "reconstructions", "sparse_points", "point_tracks")
+DERIVED_TABLES = ("detections", *POSE_TABLES)
 
 
 @dataclass(frozen=True)
@@ -187,4 +188,4 @@ def _extract(ctx: StageContext, source: Path, kind: str, staging: Path) -> tuple
     return kept, skipped, extra
 
 
-INGEST = Stage("ingest", IngestConfig, run, is_done, "frames of a video or image folder into the version")
+INGEST = Stage("ingest", IngestConfig, run, is_done)

@@ -23,6 +23,10 @@ from reconstruction.posing import pose_drive
 from reconstruction.sfm import SfmConfig, SfmError, configure_logging
 
 
+#: The tables this stage fills for a version (besides the pose columns of ``frames``).
+POSE_TABLES = ("reconstructions", "sparse_points", "point_tracks")
+
+
 @dataclass(frozen=True)
 class PoseConfig:
     """Settings of the pose stage: SfM and alignment."""
@@ -123,7 +127,7 @@ def run(ctx: StageContext) -> dict:
     track_length = np.bincount(model.track_point, minlength=len(points))
 
     def write(con: duckdb.DuckDBPyConnection, run_id: int) -> None:
-        for table in ("reconstructions", "sparse_points", "point_tracks"):
+        for table in POSE_TABLES:
             con.execute(f"DELETE FROM {table} WHERE version_id = ?", [vid])
         updates = []
         for i in range(len(names)):
@@ -161,4 +165,4 @@ def run(ctx: StageContext) -> dict:
     return summary
 
 
-POSE = Stage("pose", PoseConfig, run, is_done, "SfM, then metric, gravity-aligned cameras and sparse points")
+POSE = Stage("pose", PoseConfig, run, is_done)
