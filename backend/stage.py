@@ -84,12 +84,17 @@ class StageContext:
             The run id.
         """
         with self.store.transaction() as con:
-            run_id = self.store.record_run(
-                con, site=self.site, version=self.version, stage=self.stage, status="done",
-                config=config_dict(self.config), packages=package_versions(), started_at=self.started_at,
-                summary=summary | {"notes": self.notes})
+            run_id = self.record(con, "done", summary=summary)
             write(con, run_id)
             return run_id
+
+    def record(self, con: duckdb.DuckDBPyConnection, status: str, *, summary: dict | None = None,
+               error: str | None = None) -> int:
+        """Insert this run's record (resolved config, package versions, notes); returns its id."""
+        return self.store.record_run(
+            con, site=self.site, version=self.version, stage=self.stage, status=status,
+            config=config_dict(self.config), packages=package_versions(), started_at=self.started_at,
+            error=error, summary=(summary or {}) | {"notes": self.notes})
 
 
 @dataclass(frozen=True)
@@ -100,7 +105,6 @@ class Stage:
     run: Callable[[StageContext], dict]
     #: True when the stored results are current for this config (``process`` skips the stage).
     is_done: Callable[[StageContext], bool]
-    description: str = ""
 
 
 def run_stage(ctx: StageContext, stage: Stage) -> dict | None:
@@ -118,9 +122,7 @@ def run_stage(ctx: StageContext, stage: Stage) -> dict | None:
         if not isinstance(exc, (MapreviewError, KeyboardInterrupt)):
             message = f"{type(exc).__name__}: {exc}"
         with ctx.store.transaction() as con:
-            ctx.store.record_run(con, site=ctx.site, version=ctx.version, stage=stage.name, status="failed",
-                                 config=config_dict(ctx.config), packages=package_versions(), started_at=ctx.started_at,
-                                 error=message, summary={"notes": ctx.notes})
+            ctx.record(con, "failed", error=message)
         if isinstance(exc, MapreviewError):
             raise
         raise MapreviewError(f"{ctx.site}/{ctx.version}: stage {stage.name} failed: {message}") from exc
