@@ -42,6 +42,11 @@ class SfmConfig:
     #: Loop-closure candidates per frame (0 disables), among frames at least ``overlap`` apart.
     loop_candidates: int = 3
     mapper: Literal["incremental", "global"] = "incremental"
+    #: Smallest triangulation angle of the initial pair (COLMAP's default is 16 degrees). A slow
+    #: drive has no pair that wide among its matched pairs; COLMAP then relaxes its constraints
+    #: and picked a poor pair in 2 of 3 runs on 7-Scenes (ATE 7.5 and 10.7 cm instead of 2.3);
+    #: at 8 degrees the first search succeeds (2.30 cm in 3 of 3 runs, 4 degrees likewise).
+    init_min_tri_angle_deg: float = 8.0
     #: COLMAP camera model shared by all frames of the drive.
     camera_model: str = "SIMPLE_RADIAL"
     #: Known pinhole intrinsics (fx, fy, cx, cy) in pixels; None: estimated (self-calibration).
@@ -228,6 +233,7 @@ def _map(db_path: Path, image_dir: Path, out: Path, cfg: SfmConfig, names: list[
         return pycolmap.global_mapping(db_path, image_dir, out, opts)
     opts = pycolmap.IncrementalPipelineOptions()
     refine = cfg.intrinsics is None if cfg.refine_intrinsics is None else cfg.refine_intrinsics
+    opts.mapper.init_min_tri_angle = cfg.init_min_tri_angle_deg
     opts.ba_refine_focal_length = refine
     opts.ba_refine_extra_params = refine
     registered = [0]
