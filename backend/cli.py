@@ -15,6 +15,7 @@ from pathlib import Path
 
 from backend.errors import MapreviewError
 from backend.workspace import Workspace, check_name
+from perception.image import PerceptionError
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -111,8 +112,13 @@ def cmd_process(args: argparse.Namespace) -> int:
     from backend.pipeline import process
     from backend.pose import PoseConfig
 
+    from backend.perceive import PerceiveConfig
+
     ws = Workspace.resolve(args.workspace)
-    configs = {"pose": _pose_config(args, PoseConfig().align.camera_height_m)}
+    if not args.boundaries and (ws.root / "obstacle-boundaries.json").exists():
+        args.boundaries = str(ws.root / "obstacle-boundaries.json")  # refitted by `train-obstacles`
+    configs = {"pose": _pose_config(args, PoseConfig().align.camera_height_m),
+               "perceive": PerceiveConfig(perception=_perception_config(args))}
     results = process(ws, args.site, args.version, configs=configs, force=tuple(args.force or ()), until=args.until)
     for name, summary in results.items():
         print(f"{args.site}/{args.version} {name}: " + ("already done" if summary is None else "done"))
@@ -136,10 +142,42 @@ def cmd_frames(args: argparse.Namespace) -> int:
     return 0
 
 
+def _perception_config(args: argparse.Namespace):
+    from dataclasses import replace
+
+    from perception.backends import BackendConfig
+    from perception.pipeline import PerceptionConfig
+    from perception.training import load_boundaries
+
+    cfg = PerceptionConfig(backends=BackendConfig(
+        segmentation=args.segmentation, depth=args.depth, sam_encoder=args.sam_encoder, sam_decoder=args.sam_decoder,
+        depth_model=args.depth_model))
+    if args.boundaries:
+        gap, dispersion = load_boundaries(Path(args.boundaries))
+        cfg = replace(cfg, obstacles=replace(cfg.obstacles, gap=gap, dispersion=dispersion))
+    return cfg
+
+
 def cmd_eval(args: argparse.Namespace) -> int:
     from backend.evaluate import eval_poses, format_poses
 
     dataset = Path(args.dataset).expanduser().resolve()
+    if args.kind != "poses":
+        from tqdm import tqdm
+
+        from backend import evaluate_perception as ep
+
+        run, fmt = {"floor": (ep.eval_floor, ep.format_floor), "vp": (ep.eval_vp, ep.format_vp),
+                    "obstacles": (ep.eval_obstacles, ep.format_obstacles)}[args.kind]
+        with tqdm(desc=f"eval {args.kind}", unit="image", leave=False) as bar:
+            def progress(done: int, total: int) -> None:
+                bar.total = total
+                bar.update(done - bar.n)
+            result = run(dataset, _perception_config(args), stride=args.stride, limit=args.limit, progress=progress)
+        print(fmt(result))
+        if args.json:
+            Path(args.json).write_text(json.dumps(result, indent=1))
+        return 0
     # Camera height: the demo drive says its own (drive.json); elsewhere only when given.
     result = eval_poses(dataset, _pose_config(args, None), stride=args.stride, limit=args.limit)
     print(format_poses(result))
@@ -147,6 +185,45 @@ def cmd_eval(args: argparse.Namespace) -> int:
         print(f"  not registered: {name}: {reason}")
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=1))
+    return 0
+
+
+def cmd_train_obstacles(args: argparse.Namespace) -> int:
+    from backend.evaluate_perception import eval_obstacles, scores
+    from perception.training import fit_boundary, save_boundaries
+
+    cfg = _perception_config(args)
+    xs = {"gap": [], "dispersion": []}
+    ys = []
+    for folder in args.datasets:
+        r = eval_obstacles(Path(folder).expanduser().resolve(), cfg)
+        for row in r["per_image"]:
+            xs["gap"].append(row["gap_x"])
+            xs["dispersion"].append(row["dispersion_x"])
+            ys.append(row["obstacle"])
+        print(f"{folder}: {r['frames']} frames")
+    import numpy as np
+
+    y = np.array(ys, bool)
+    source = f"train-obstacles on {', '.join(args.datasets)} ({len(y)} frames, C={args.c})"
+    fitted = {name: fit_boundary(np.array(x), y, args.c, source) for name, x in xs.items()}
+    report = {}
+    for name, b in fitted.items():
+        old = getattr(cfg.obstacles, name)
+        for label, boundary in (("before", old), ("after", b)):
+            pred = np.array([boundary.decide(v) for v in xs[name]])
+            f1 = scores(float((pred & y).sum()), float((pred & ~y).sum()), float((~pred & y).sum()), 0.0)["f1"]
+            report[f"{name}_{label}_f1"] = f1
+        print(f"{name:<10} boundary {b.weight:+.4f}·x {b.bias:+.4f} (x > {b.threshold:.4f}); training F1 "
+              f"{report[name + '_before_f1']:.3f} with {old.source or 'the old boundary'} -> "
+              f"{report[name + '_after_f1']:.3f}")
+    out = Path(args.out) if args.out else Workspace.resolve(args.workspace).root / "obstacle-boundaries.json"
+    if out.exists() and not args.force:
+        raise MapreviewError(f"{out}: exists; pass --force to replace it")
+    save_boundaries(out, fitted["gap"], fitted["dispersion"],
+                    {"datasets": args.datasets, "frames": int(len(y)), "obstacle_frames": int(y.sum()), "c": args.c,
+                     "backends": cfg.backends.__dict__, **report})
+    print(f"boundaries written to {out} (use with --boundaries)")
     return 0
 
 
@@ -209,10 +286,22 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--mapper", choices=("incremental", "global"), default="incremental")
         p.add_argument("--matcher", choices=("auto", "sequential", "exhaustive"), default="auto")
 
+    def perception_options(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--segmentation", choices=("felzenszwalb", "sam-onnx"), default="felzenszwalb")
+        p.add_argument("--depth", choices=("geometric", "depth-anything-v2"), default="geometric")
+        p.add_argument("--sam-encoder", metavar="ONNX", help="SAM-family image encoder (for --segmentation sam-onnx)")
+        p.add_argument("--sam-decoder", metavar="ONNX", help="SAM-family prompt decoder (for --segmentation sam-onnx)")
+        p.add_argument("--depth-model", default="depth-anything-v2-small", metavar="ONNX",
+                       help="Depth Anything V2 file or known model name (for --depth depth-anything-v2)")
+        p.add_argument("--boundaries", metavar="JSON", help="obstacle SVM boundaries from `mapreview train-obstacles` "
+                                                            "(default: the paper's; process: the workspace's "
+                                                            "obstacle-boundaries.json when there is one)")
+
     p = sub.add_parser("process", parents=[common], help="run the pipeline stages not yet done for SITE/VERSION")
     p.add_argument("site")
     p.add_argument("version")
     pose_options(p)
+    perception_options(p)
     p.add_argument("--force", action="append", metavar="STAGE", help="re-run this stage even if done (repeatable)")
     p.add_argument("--until", metavar="STAGE", help="stop after this stage")
     p.set_defaults(func=cmd_process)
@@ -224,13 +313,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_frames)
 
     p = sub.add_parser("eval", parents=[common], help="measure a stage against ground truth")
-    p.add_argument("kind", choices=("poses",))
-    p.add_argument("dataset", help="a sequence folder (frame-N.color.*, frame-N.pose.txt, camera-intrinsics.txt)")
+    p.add_argument("kind", choices=("poses", "floor", "vp", "obstacles"))
+    p.add_argument("dataset", help="poses: a sequence folder (frame-N.color.*, frame-N.pose.txt, "
+                                   "camera-intrinsics.txt); floor: images/ + masks/ [+ ignore_masks/]; vp: York Urban "
+                                   "(ground_truth.json + images/); obstacles: a labelled image folder (labels.csv)")
     p.add_argument("--stride", type=int, default=1, help="every Nth frame")
     p.add_argument("--limit", type=int, default=None, help="at most N frames (after the stride)")
     p.add_argument("--json", metavar="PATH", help="also write the figures as JSON")
     pose_options(p)
+    perception_options(p)
     p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("train-obstacles", parents=[common],
+                       help="refit the gap and dispersion SVM boundaries on labelled image folders")
+    p.add_argument("datasets", nargs="+", help="labelled image folders (labels.csv: image,obstacle[,sparse])")
+    p.add_argument("--c", type=float, default=1.0, help="soft-margin C of the linear SVMs (default 1)")
+    p.add_argument("--out", metavar="JSON", help="where to write them (default: WORKSPACE/obstacle-boundaries.json)")
+    p.add_argument("--force", action="store_true", help="replace an existing file")
+    perception_options(p)
+    p.set_defaults(func=cmd_train_obstacles)
 
     p = sub.add_parser("status", parents=[common], help="sites, versions, stages done, failures")
     p.add_argument("--json", metavar="PATH", help="also write the status as JSON")
@@ -244,7 +345,7 @@ def main(argv: list[str] | None = None) -> int:
     args.debug = getattr(args, "debug", False)
     try:
         return args.func(args)
-    except MapreviewError as exc:
+    except (MapreviewError, PerceptionError) as exc:
         if args.debug:
             traceback.print_exc()
         print(f"error: {exc}", file=sys.stderr)

@@ -11,11 +11,12 @@ from typing import Any
 
 from backend.errors import MapreviewError
 from backend.ingest import INGEST, IngestConfig
+from backend.perceive import PERCEIVE
 from backend.pose import POSE
 from backend.stage import Stage, StageContext, run_stage
 from backend.workspace import Workspace
 
-STAGES: tuple[Stage, ...] = (INGEST, POSE)
+STAGES: tuple[Stage, ...] = (INGEST, POSE, PERCEIVE)
 
 
 def stage(name: str) -> Stage:

@@ -1,0 +1,316 @@
+"""``mapreview eval floor|vp|obstacles DATASET``: perception against ground truth.
+
+Dataset layouts (``../shared/docs/DESIGN.md``):
+- floor: ``images/NAME.*``, ``masks/NAME.png`` (255 = floor), optional ``ignore_masks/NAME.png``;
+- vp: York Urban as in ``../shared/data/york-urban`` (``ground_truth.json`` + ``images/``);
+- obstacles: a labelled image folder, ``labels.csv`` (``image,obstacle[,sparse]``) with the
+  images in ``images/`` or beside it (the demo drive's sequence folders), optional
+  ``camera-intrinsics.txt``.
+Images are perceived in two worker processes (one Perceiver each).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import time
+from collections import defaultdict
+from collections.abc import Callable, Iterable
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from backend.errors import MapreviewError
+from perception.depth import SceneHint
+from perception.floor import floor_diagnostics
+from perception.image import PerceptionError
+from perception.obstacles import fuse
+from perception.pipeline import PerceptionConfig, Perceiver
+
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
+_worker: Perceiver | None = None
+
+
+def read_rgb(path: Path) -> np.ndarray:
+    """An image file as (H, W, 3) uint8 RGB; MapreviewError naming the file if it cannot be read."""
+    data = np.fromfile(path, np.uint8) if path.is_file() else None
+    img = cv2.imdecode(data, cv2.IMREAD_COLOR) if data is not None and data.size else None
+    if img is None:
+        raise MapreviewError(f"{path}: not a readable image")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def _init(cfg: PerceptionConfig) -> None:
+    global _worker
+    cv2.setNumThreads(1)
+    _worker = Perceiver(cfg)
+
+
+def _perceive_one(job: tuple[Path, float | None]):
+    path, focal = job
+    rgb = read_rgb(path)
+    try:
+        return path, rgb.shape[:2], _worker(rgb, SceneHint(focal_px=focal), what=str(path))
+    except PerceptionError as exc:
+        raise MapreviewError(str(exc)) from None
+
+
+def perceive_all(jobs: list[tuple[Path, float | None]], cfg: PerceptionConfig, workers: int | None = None,
+                 progress: Callable[[int, int], None] | None = None) -> Iterable:
+    """(path, input (H, W), Perception) for each (path, focal px or None), in order."""
+    workers = workers or min(2, os.cpu_count() or 1)
+    if workers <= 1:
+        _init(cfg)
+        results = map(_perceive_one, jobs)
+    else:
+        pool = ProcessPoolExecutor(workers, initializer=_init, initargs=(cfg,))
+        results = pool.map(_perceive_one, jobs)
+    try:
+        for i, r in enumerate(results):
+            if progress:
+                progress(i + 1, len(jobs))
+            yield r
+    finally:
+        if workers > 1:
+            pool.shutdown(cancel_futures=True)
+
+
+def scores(tp: float, fp: float, fn: float, tn: float) -> dict[str, float]:
+    """Precision, recall, accuracy, F1 and IoU from counts (0 where undefined)."""
+    p = tp / (tp + fp) if tp + fp else 0.0
+    r = tp / (tp + fn) if tp + fn else 0.0
+    total = tp + fp + fn + tn
+    return {"precision": p, "recall": r, "accuracy": (tp + tn) / total if total else 0.0,
+            "f1": 2 * p * r / (p + r) if p + r else 0.0, "iou": tp / (tp + fp + fn) if tp + fp + fn else 0.0}
+
+
+def _select(items: list, stride: int, limit: int | None) -> list:
+    return items[::stride][:limit]
+
+
+def eval_floor(folder: Path, cfg: PerceptionConfig = PerceptionConfig(), *, stride: int = 1,
+               limit: int | None = None, progress=None) -> dict:
+    """Floor pixel scores per image (at full resolution, ignore masks honoured), averaged per
+    scene group (the name without its trailing ``_fNNNNNN``) and overall, with the pooled-pixel
+    scores and the paper's fragmentation / max ratio / mask dispersion."""
+    images = sorted(p for p in (folder / "images").glob("*") if p.suffix.lower() in IMAGE_SUFFIXES) \
+        if (folder / "images").is_dir() else []
+    if not images:
+        raise MapreviewError(f"{folder}: no images/ with .jpg/.png files (a floor dataset has images/, masks/)")
+    images = _select(images, stride, limit)
+    per_image, pooled = [], defaultdict(float)
+    t0 = time.perf_counter()
+    for path, (h0, w0), r in perceive_all([(p, None) for p in images], cfg, progress=progress):
+        name = path.stem
+        truth = _read_mask(folder / "masks" / f"{name}.png", (h0, w0))
+        ig_path = folder / "ignore_masks" / f"{name}.png"
+        ignore = _read_mask(ig_path, (h0, w0)) if ig_path.exists() else np.zeros((h0, w0), bool)
+        pred = cv2.resize(r.floor.mask.astype(np.uint8), (w0, h0), interpolation=cv2.INTER_NEAREST) > 0
+        masks = cv2.resize(r.floor.masks, (w0, h0), interpolation=cv2.INTER_NEAREST)
+        k = ~ignore
+        c = {"tp": float((pred & truth & k).sum()), "fp": float((pred & ~truth & k).sum()),
+             "fn": float((~pred & truth & k).sum()), "tn": float((~pred & ~truth & k).sum())}
+        for key, v in c.items():
+            pooled[key] += v
+        row = {"image": path.name, "group": name.rsplit("_f", 1)[0], **scores(c["tp"], c["fp"], c["fn"], c["tn"]),
+               **floor_diagnostics(masks, truth, ignore), "seconds": sum(r.timings.values())}
+        per_image.append(row)
+    keys = ("precision", "recall", "accuracy", "f1", "iou", "fragmentation", "max_ratio", "mask_dispersion")
+
+    def mean(rows):
+        return {k: float(np.mean([x[k] for x in rows])) for k in keys}
+
+    groups = defaultdict(list)
+    for row in per_image:
+        groups[row["group"]].append(row)
+    return {"dataset": str(folder), "images": len(per_image), **mean(per_image),
+            "pooled": scores(pooled["tp"], pooled["fp"], pooled["fn"], pooled["tn"]),
+            "per_group": {g: {"images": len(rows), **mean(rows)} for g, rows in sorted(groups.items())},
+            "seconds_per_image": float(np.mean([x["seconds"] for x in per_image])),
+            "wall_seconds_per_image": (time.perf_counter() - t0) / len(per_image), "per_image": per_image}
+
+
+def _read_mask(path: Path, shape: tuple[int, int]) -> np.ndarray:
+    m = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if m is None:
+        raise MapreviewError(f"{path}: missing or unreadable mask")
+    if m.shape != shape:
+        raise MapreviewError(f"{path}: mask is {m.shape[1]}x{m.shape[0]}, its image {shape[1]}x{shape[0]}")
+    return m > 127
+
+
+def eval_vp(folder: Path, cfg: PerceptionConfig = PerceptionConfig(), *, stride: int = 1, limit: int | None = None,
+            progress=None) -> dict:
+    """Angular error (degrees, through K) of the fused forward VP and of the edge-only and
+    depth-only VPs (Table 4's ablation) to the nearest ground-truth VP, York Urban style."""
+    gt_path = folder / "ground_truth.json"
+    if not gt_path.exists():
+        raise MapreviewError(f"{gt_path}: missing (a VP dataset has ground_truth.json and images/)")
+    gt = json.loads(gt_path.read_text())
+    K = np.asarray(gt["K"], float)
+    names = _select(sorted(gt["images"]), stride, limit)
+    paths = []
+    for n in names:
+        found = [p for p in (folder / "images").glob(f"{n}.*") if p.suffix.lower() in IMAGE_SUFFIXES]
+        if not found:
+            raise MapreviewError(f"{folder / 'images'}: no image for {n} of ground_truth.json")
+        paths.append(found[0])
+    errors: dict[str, list[float]] = {"fused": [], "edge": [], "depth": []}
+    per_image, secs = [], []
+    for (path, (h0, w0), r), n in zip(perceive_all([(p, K[0, 0]) for p in paths], cfg, progress=progress), names):
+        dirs = np.asarray(gt["images"][n]["vp_directions_cam_yup"], float)
+        row = {"image": path.name}
+        for kind, pt in (("fused", r.fused_vp), ("edge", r.edge_vp), ("depth", r.depth_vp)):
+            e = 90.0 if pt is None else vp_angular_error(np.asarray(pt) * r.scale, K, dirs)
+            errors[kind].append(e)
+            row[f"{kind}_deg"] = e
+        per_image.append(row)
+        secs.append(sum(r.timings.values()))
+
+    def summary(e):
+        e = np.asarray(e)
+        return {"median_deg": float(np.median(e)), "mean_deg": float(e.mean()), "under_2deg": float(np.mean(e < 2)),
+                "under_5deg": float(np.mean(e < 5)), "under_10deg": float(np.mean(e < 10))}
+
+    return {"dataset": str(folder), "images": len(names), **summary(errors["fused"]),
+            "per_method": {k: summary(v) for k, v in errors.items()},
+            "seconds_per_image": float(np.mean(secs)), "per_image": per_image}
+
+
+def vp_angular_error(vp_px: np.ndarray, K: np.ndarray, directions_yup: np.ndarray) -> float:
+    """Degrees between the ray of pixel ``vp_px`` and the nearest of the (3, 3) ground-truth VP
+    directions (camera frame with y up, sign-free)."""
+    ray = np.linalg.inv(K) @ np.array([vp_px[0], vp_px[1], 1.0])
+    ray = ray * [1.0, -1.0, 1.0]
+    ray /= np.linalg.norm(ray)
+    d = directions_yup / np.linalg.norm(directions_yup, axis=1, keepdims=True)
+    return float(np.degrees(np.arccos(np.clip(np.abs(d @ ray).max(), -1, 1))))
+
+
+@dataclass
+class LabelledImages:
+    """A labelled image folder (DESIGN.md)."""
+
+    paths: list[Path]
+    obstacle: list[bool]
+    sparse: list[bool | None]
+    focal_px: float | None
+
+
+def read_labelled_images(folder: Path, stride: int = 1, limit: int | None = None) -> LabelledImages:
+    """Read ``labels.csv`` (``image,obstacle[,sparse]``) and find its images."""
+    csv_path = folder / "labels.csv"
+    if not csv_path.exists():
+        raise MapreviewError(f"{csv_path}: missing (a labelled image folder has labels.csv: image,obstacle[,sparse])")
+    base = folder / "images" if (folder / "images").is_dir() else folder
+    with csv_path.open(newline="") as f:
+        reader = csv.DictReader(f)
+        if not reader.fieldnames or not {"image", "obstacle"} <= set(reader.fieldnames):
+            raise MapreviewError(f"{csv_path}: the header must be image,obstacle[,sparse], got {reader.fieldnames}")
+        rows = list(reader)
+    rows = _select(rows, stride, limit)
+    paths, obstacle, sparse = [], [], []
+    for i, row in enumerate(rows, start=2):
+        if row["obstacle"] not in ("0", "1"):
+            raise MapreviewError(f"{csv_path}:{i}: obstacle must be 0 or 1, got {row['obstacle']!r}")
+        path = base / row["image"]
+        if not path.exists():
+            raise MapreviewError(f"{csv_path}:{i}: image {path} not found")
+        paths.append(path)
+        obstacle.append(row["obstacle"] == "1")
+        sparse.append(row.get("sparse") == "1" if row.get("sparse") not in (None, "") else None)
+    k_path = folder / "camera-intrinsics.txt"
+    focal = float(np.loadtxt(k_path)[0, 0]) if k_path.exists() else None
+    return LabelledImages(paths, obstacle, sparse, focal)
+
+
+#: The module combinations of the paper's Table 5, as functions of (gap, dispersion, depth).
+COMBINATIONS: dict[str, Callable[[bool, bool, bool], bool]] = {
+    "gap": lambda g, s, d: g,
+    "dispersion": lambda g, s, d: s,
+    "depth": lambda g, s, d: d,
+    "gap+dispersion": lambda g, s, d: g and s,
+    "gap+depth": lambda g, s, d: g and d,
+    "dispersion+depth": lambda g, s, d: s and d,
+    "fused": fuse,
+}
+
+
+def eval_obstacles(folder: Path, cfg: PerceptionConfig = PerceptionConfig(), *, stride: int = 1,
+                   limit: int | None = None, progress=None) -> dict:
+    """"Obstacle in the driving path" scores of the fused verdict, of each module and each pair
+    (pairs: obstacle when both say so), and of the fused verdict on sparse-obstacle frames."""
+    data = read_labelled_images(folder, stride, limit)
+    votes, per_image, secs = [], [], []
+    for (path, _, r), truth, sp in zip(perceive_all([(p, data.focal_px) for p in data.paths], cfg,
+                                                    progress=progress), data.obstacle, data.sparse):
+        v = r.verdicts
+        votes.append((v.gap, v.dispersion, v.depth))
+        per_image.append({"image": path.name, "obstacle": truth, "sparse": sp, "gap_x": v.gap_x, "gap": v.gap,
+                          "dispersion_x": v.dispersion_x, "dispersion": v.dispersion, "depth": v.depth,
+                          "fused": v.fused, "obstacles": len(v.obstacles)})
+        secs.append(sum(r.timings.values()))
+    truth = np.array(data.obstacle)
+
+    def score(pred: np.ndarray, keep: np.ndarray | None = None) -> dict:
+        t, p = (truth, pred) if keep is None else (truth[keep], pred[keep])
+        out = scores(float((p & t).sum()), float((p & ~t).sum()), float((~p & t).sum()), float((~p & ~t).sum()))
+        out.pop("iou")
+        return {"frames": int(len(t)), **out}
+
+    per_module = {name: score(np.array([f(*x) for x in votes], bool)) for name, f in COMBINATIONS.items()}
+    fused = np.array([f["fused"] for f in per_image], bool)
+    sparse_known = [s for s in data.sparse if s is not None]
+    result = {"dataset": str(folder), "frames": len(per_image), **{k: v for k, v in per_module["fused"].items()
+                                                                   if k != "frames"},
+              "per_module": per_module, "seconds_per_frame": float(np.mean(secs)), "per_image": per_image}
+    if sparse_known:
+        sp = np.array([bool(s) for s in data.sparse])
+        # Sparse-obstacle frames against the free frames (dense-obstacle frames left out).
+        result["sparse"] = score(fused, sp | ~truth)
+        result["dense"] = score(fused, ~sp)
+    return result
+
+
+def format_floor(r: dict) -> str:
+    """:func:`eval_floor`'s figures as a table: overall (mean of images, pooled) and per group."""
+    head = (f"{'group':<28} {'images':>6} {'P':>6} {'R':>6} {'acc':>6} {'F1':>6} {'IoU':>6} {'frag':>6} "
+            f"{'maxr':>6} {'disp':>8}")
+    def line(name, x):
+        return (f"{name:<28} {x['images']:>6} {x['precision']:6.3f} {x['recall']:6.3f} {x['accuracy']:6.3f} "
+                f"{x['f1']:6.3f} {x['iou']:6.3f} {x['fragmentation']:6.2f} {x['max_ratio']:6.3f} "
+                f"{x['mask_dispersion']:8.5f}")
+    rows = [head] + [line(g, x) for g, x in r["per_group"].items()] + [line("all (mean of images)", r)]
+    p = r["pooled"]
+    rows.append(f"{'all (pooled pixels)':<28} {r['images']:>6} {p['precision']:6.3f} {p['recall']:6.3f} "
+                f"{p['accuracy']:6.3f} {p['f1']:6.3f} {p['iou']:6.3f}")
+    rows.append(f"seconds per image (perception, at the analysis size): {r['seconds_per_image']:.3f}")
+    return "\n".join(rows)
+
+
+def format_vp(r: dict) -> str:
+    """:func:`eval_vp`'s figures: fused, edge-only and depth-only VPs (the paper's Table 4)."""
+    rows = [f"{'VP':<8} {'median':>7} {'mean':>7} {'<2deg':>6} {'<5deg':>6} {'<10deg':>6}"]
+    for name, x in r["per_method"].items():
+        rows.append(f"{name:<8} {x['median_deg']:7.2f} {x['mean_deg']:7.2f} {x['under_2deg']:6.2f} "
+                    f"{x['under_5deg']:6.2f} {x['under_10deg']:6.2f}")
+    rows.append(f"{r['images']} images; seconds per image: {r['seconds_per_image']:.3f}")
+    return "\n".join(rows)
+
+
+def format_obstacles(r: dict) -> str:
+    """:func:`eval_obstacles`'s figures: each module, each pair and the fusion (Table 5)."""
+    rows = [f"{'modules':<18} {'P':>6} {'R':>6} {'acc':>6} {'F1':>6}"]
+    for name, x in r["per_module"].items():
+        rows.append(f"{name:<18} {x['precision']:6.3f} {x['recall']:6.3f} {x['accuracy']:6.3f} {x['f1']:6.3f}")
+    for key in ("sparse", "dense"):
+        if key in r:
+            x = r[key]
+            rows.append(f"fused, {key + ' vs free':<10} {x['precision']:6.3f} {x['recall']:6.3f} {x['accuracy']:6.3f} "
+                        f"{x['f1']:6.3f}  ({x['frames']} frames)")
+    rows.append(f"{r['frames']} frames; seconds per frame: {r['seconds_per_frame']:.3f}")
+    return "\n".join(rows)

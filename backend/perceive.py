@@ -1,0 +1,224 @@
+"""The ``perceive`` stage: the paper's perception on every frame of a version, into the store.
+
+Per frame, the store gets one ``detections`` row per module (floor, vp, gap, dispersion, depth,
+fused) with its verdict, feature and every intermediate value, and two files in
+``VERSION/perception/frames-XXXXXXXX/`` (a new folder per run, the old one removed after the
+commit): ``frame-N.labels.png`` (the label map, :class:`perception.labels.Label`
+values, at the analysis size) and ``frame-N.overlay.jpg`` (what the viewer's inspector shows).
+
+Inside a posed drive the geometry replaces guesses: each registered frame's horizon comes from
+its pose (the world is Z up after the pose stage), its focal length from the intrinsics, and its
+camera height from its height above the floor (z = 0) when the scale is metric.
+
+Resumable: each frame's result is kept in ``VERSION/perception/cache-KEY/`` (KEY: the config)
+as it is computed, so a killed run continues where it stopped; the store is written once, with
+the run record, at the end. Frames are perceived by ``workers`` processes (default: 2).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import uuid
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import duckdb
+import numpy as np
+
+from backend.errors import MapreviewError
+from backend.stage import Stage, StageContext, config_dict
+from perception.depth import SceneHint
+from perception.image import PerceptionError
+from perception.overlay import draw_overlay
+from perception.pipeline import PerceptionConfig, Perceiver
+
+MODULES = ("floor", "vp", "gap", "dispersion", "depth", "fused")
+
+
+@dataclass(frozen=True)
+class PerceiveConfig:
+    """Settings of the perceive stage."""
+
+    perception: PerceptionConfig = field(default_factory=PerceptionConfig)
+    #: Use the drive's poses for horizon, focal length and camera height (registered frames).
+    use_poses: bool = True
+    #: Worker processes (0: one per core, at most 2).
+    workers: int = 0
+
+
+def horizon_row(cam_from_world: np.ndarray, fy: float, cy: float) -> float | None:
+    """Row (pixels) of the horizon of a camera in a Z-up world: where the horizontal direction
+    straight ahead of it projects. None when the camera looks (almost) straight up or down."""
+    R = cam_from_world[:3, :3]
+    ahead = R.T @ np.array([0.0, 0.0, 1.0])
+    ahead[2] = 0.0
+    n = np.linalg.norm(ahead)
+    if n < 0.05:
+        return None
+    c = R @ (ahead / n)
+    return float(fy * c[1] / c[2] + cy) if c[2] > 1e-6 else None
+
+
+def _key(cfg: PerceiveConfig) -> str:
+    return hashlib.sha1(json.dumps(config_dict(cfg.perception), sort_keys=True).encode()).hexdigest()[:12]
+
+
+def is_done(ctx: StageContext) -> bool:
+    with ctx.store.reader() as con:
+        last = ctx.store.last_run(con, ctx.site, ctx.version, "perceive")
+        before = [ctx.store.last_run(con, ctx.site, ctx.version, s) for s in ("ingest", "pose")]
+    if last is None or any(b is not None and b["run_id"] > last["run_id"] for b in before):
+        return False
+    return last["config"] == config_dict(ctx.config)
+
+
+_worker: Perceiver | None = None
+
+
+def _init(cfg: PerceptionConfig) -> None:
+    global _worker
+    cv2.setNumThreads(1)
+    _worker = Perceiver(cfg)
+
+
+def _perceive_frame(job: dict) -> dict:
+    """Perceive one frame, write its files, and return its detections (JSON types)."""
+    path, out_dir, idx = Path(job["path"]), Path(job["out_dir"]), job["idx"]
+    cached = out_dir / f"frame-{idx}.json"
+    if cached.exists():
+        return json.loads(cached.read_text())
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        result = {"idx": idx, "error": f"{path}: not a readable image"}
+    else:
+        rgb = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+        try:
+            p = _worker(rgb, SceneHint(**job["hint"]), what=str(path))
+        except PerceptionError as exc:
+            result = {"idx": idx, "error": str(exc)}
+        else:
+            cv2.imwrite(str(out_dir / f"frame-{idx}.labels.png"), p.labels)
+            overlay = cv2.cvtColor(draw_overlay(rgb, p), cv2.COLOR_RGB2BGR)
+            cv2.imwrite(str(out_dir / f"frame-{idx}.overlay.jpg"), overlay, [cv2.IMWRITE_JPEG_QUALITY, 88])
+            result = {"idx": idx, **detections(p)}
+    cached.write_text(json.dumps(result))
+    return result
+
+
+def _pt(p) -> list[float] | None:
+    return None if p is None else [float(p[0]), float(p[1])]
+
+
+def detections(p) -> dict:
+    """One frame's :class:`perception.pipeline.Perception` as module -> (verdict, feature, values)."""
+    v = p.verdicts
+    oc = p.floor
+    return {"analysis_shape": list(p.shape), "scale": p.scale, "timings": p.timings, "modules": {
+        "floor": (None, float(oc.mask.mean()), {"roi": list(oc.roi), "seeds": len(oc.seeds),
+                                                  "merged": len(oc.merged)}),
+        "vp": (None, None, {"edge": _pt(p.edge_vp), "depth": _pt(p.depth_vp), "fused": _pt(p.fused_vp),
+                            "region": p.vp_region, "pyramid": p.pyramid_vps.tolist(), "horizon_v": p.horizon_v,
+                            "horizon_source": p.horizon_source}),
+        "gap": (v.gap, v.gap_x, {}),
+        "dispersion": (v.dispersion, v.dispersion_x, {}),
+        "depth": (v.depth, None, {"candidates": v.candidates, "median_depth": v.median_depth,
+                                  "obstacles": v.obstacles, "depth_source": p.depth.source,
+                                  "metric": p.depth.metric}),
+        "fused": (v.fused, None, {"modules": [v.gap, v.dispersion, v.depth]}),
+    }}
+
+
+def run(ctx: StageContext) -> dict:
+    cfg: PerceiveConfig = ctx.config
+    store = ctx.store
+    with store.reader() as con:
+        vid = store.require_version(con, ctx.site, ctx.version)
+        rows = con.execute("SELECT idx, image_path, registered, cam_from_world, camera_model, camera_params "
+                           "FROM frames WHERE version_id = ? ORDER BY idx", [vid]).fetchall()
+        rec = con.execute("SELECT alignment FROM reconstructions WHERE version_id = ?", [vid]).fetchone()
+    if not rows:
+        raise MapreviewError(f"{ctx.site}/{ctx.version} has no frames; ingest a drive first")
+    metric = rec is not None and json.loads(rec[0]).get("scale_source") not in (None, "none")
+    out_root = ctx.version_dir / "perception"
+    out_dir = out_root / f"cache-{_key(cfg)}"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    jobs = []
+    for idx, image_path, registered, pose, model, params in rows:
+        hint: dict = {}
+        if cfg.use_poses and registered and pose is not None and params:
+            # COLMAP's parameter order: fx, fy, cx, cy for the two-focal models, else f, cx, cy, ...
+            two = model in ("PINHOLE", "OPENCV", "FULL_OPENCV", "OPENCV_FISHEYE")
+            fy, cy = (params[1], params[3]) if two else (params[0], params[2])
+            T = np.asarray(pose, float).reshape(3, 4)
+            hint = {"horizon_v": horizon_row(T, fy, cy), "focal_px": float(fy)}
+            if metric:
+                centre_z = float(-(T[:, :3].T @ T[:, 3])[2])
+                if centre_z > 0.02:
+                    hint["camera_height_m"] = centre_z
+        jobs.append({"idx": idx, "path": str(ctx.version_dir / image_path), "out_dir": str(out_dir), "hint": hint})
+    workers = cfg.workers or min(2, os.cpu_count() or 1)
+    results: dict[int, dict] = {}
+    bar = ctx.progress(len(jobs), "perceive")
+    try:
+        if workers <= 1:
+            _init(cfg.perception)
+            for job in jobs:
+                results[job["idx"]] = _perceive_frame(job)
+                bar.update()
+        else:
+            with ProcessPoolExecutor(workers, initializer=_init, initargs=(cfg.perception,)) as pool:
+                for fut in as_completed([pool.submit(_perceive_frame, j) for j in jobs]):
+                    r = fut.result()
+                    results[r["idx"]] = r
+                    bar.update()
+    finally:
+        bar.close()
+    failed = {i: r["error"] for i, r in results.items() if "error" in r}
+    for i, err in sorted(failed.items()):
+        ctx.note(f"frame {i} not perceived: {err}")
+    if len(failed) == len(results):
+        raise MapreviewError(f"{ctx.site}/{ctx.version}: no frame could be perceived (first: {failed[min(failed)]})")
+    # This run's files go to a new folder the store rows point to; older ones go after the commit.
+    files = f"frames-{uuid.uuid4().hex[:8]}"
+    staging = out_root / files
+    staging.mkdir()
+    for i, r in results.items():
+        if "error" not in r:
+            for kind in ("labels.png", "overlay.jpg"):
+                shutil.copy2(out_dir / f"frame-{i}.{kind}", staging / f"frame-{i}.{kind}")
+
+    def write(con: duckdb.DuckDBPyConnection, run_id: int) -> None:
+        con.execute("DELETE FROM detections WHERE version_id = ?", [vid])
+        values = []
+        for i, r in sorted(results.items()):
+            if "error" in r:
+                values.append((vid, i, "fused", run_id, None, None, json.dumps({"error": r["error"]}), None))
+                continue
+            for module, (verdict, feature, extra) in r["modules"].items():
+                artifact = {"floor": f"perception/{files}/frame-{i}.labels.png",
+                            "fused": f"perception/{files}/frame-{i}.overlay.jpg"}.get(module)
+                extra = extra | ({"timings": r["timings"], "analysis_shape": r["analysis_shape"], "scale": r["scale"]}
+                                 if module == "fused" else {})
+                values.append((vid, i, module, run_id, verdict, feature, json.dumps(extra), artifact))
+        con.executemany("INSERT INTO detections VALUES (?, ?, ?, ?, ?, ?, ?, ?)", values)
+
+    ok = [r for r in results.values() if "error" not in r]
+    verdicts = {m: sum(bool(r["modules"][m][0]) for r in ok) for m in ("gap", "dispersion", "depth", "fused")}
+    seconds = [sum(r["timings"].values()) for r in ok]
+    summary = {"frames": len(results), "perceived": len(ok), "failed": len(failed), "obstacle_frames": verdicts,
+               "seconds_per_frame": float(np.mean(seconds)), "workers": workers, "posed_hints": sum(
+                   bool(j["hint"]) for j in jobs)}
+    ctx.commit(write, summary)
+    for old in out_root.iterdir():  # after the commit: older runs' files and this run's cache
+        if old.name != files:
+            shutil.rmtree(old, ignore_errors=True)
+    return summary
+
+
+PERCEIVE = Stage("perceive", PerceiveConfig, run, is_done)
+

@@ -1,0 +1,203 @@
+"""The floor module (paper, section 3.3): a bottom region of interest, a segmentation, and the
+merging of segments adjacent to the floor whose depth is similar into one floor mask.
+
+Segments grow into the floor from those covering the square ROI at the bottom centre. A
+neighbour joins when the depth step across the shared boundary is small (a continuous
+surface) and either its colour is close to the seed floor's, or it is close to the floor
+segment it touches across a weak edge (shading and reflections change gradually). With the
+geometric depth backend the depth test is the floor plane's: it stops at the horizon.
+"""
+
+from __future__ import annotations
+
+import heapq
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from perception.segmentation import Segments
+
+
+@dataclass(frozen=True)
+class FloorConfig:
+    """Thresholds of the floor merging (colour in CIE Lab units, depth as |Δ log depth|)."""
+
+    #: Side of the square ROI as a fraction of the image height, at the bottom centre.
+    roi_size: float = 0.25
+    #: A segment is a seed when it covers at least this share of the ROI.
+    seed_cover: float = 0.08
+    #: Joins when its mean colour is within this distance of the seed floor's.
+    global_color: float = 14.0
+    #: ... or within this of the touching floor segment's, across an edge weaker than ``edge``.
+    local_color: float = 9.0
+    edge: float = 14.0
+    #: Largest mean |Δ log depth| across the boundary (0.15: a 16 % depth step).
+    depth_step: float = 0.15
+    #: A segment joins only when at least this share of its pixels has a known depth (with
+    #: the geometric backend: lies below the horizon).
+    depth_known: float = 0.9
+    #: A segment joins only when its colours are at least this much more likely (mean log
+    #: ratio) under the seed floor's colour histogram than under that of the pixels above the
+    #: horizon (which are never floor): white walls beside a grey floor stay out.
+    min_log_ratio: float = 0.0
+    #: Second pass: neighbours whose mean log ratio, against the histogram of the floor grown
+    #: so far, is at least this join; None: no second pass.
+    second_pass_log_ratio: float | None = 1.0
+    #: Non-floor holes inside the floor smaller than this share of the image are filled.
+    fill_holes: float = 0.002
+
+
+@dataclass
+class Floor:
+    """The floor mask and what produced it."""
+
+    mask: np.ndarray  #: (H, W) bool
+    roi: tuple[int, int, int, int]  #: x0, y0, x1, y1 (pixels, exclusive end)
+    seeds: list[int]  #: segment ids that seeded the floor
+    merged: list[int]  #: segment ids merged into the floor (seeds included)
+    masks: np.ndarray  #: (H, W) int32 partition after merging: the floor is one id (``floor_id``)
+    floor_id: int
+
+
+def bottom_roi(shape: tuple[int, int], size: float) -> tuple[int, int, int, int]:
+    """The square ROI at the bottom centre: x0, y0, x1, y1 (side ``size`` × image height)."""
+    h, w = shape
+    side = max(2, round(size * h))
+    x0 = (w - side) // 2
+    return x0, h - side, x0 + side, h
+
+
+def detect_floor(rgb: np.ndarray, segments: Segments, depth: np.ndarray | None,
+                 horizon_v: float | None = None, cfg: FloorConfig = FloorConfig()) -> Floor:
+    """Merge the segments of the (H, W, 3) uint8 RGB image into one floor mask.
+
+    Args:
+        segments: partition of the image (same H, W).
+        depth: (H, W) larger = farther, NaN unknown (unknown depth never merges); None: no depth
+            test.
+        horizon_v: row of the horizon; None: no colour model of what is not floor.
+    """
+    h, w = segments.labels.shape
+    lab = cv2.cvtColor(rgb, cv2.COLOR_RGB2LAB).astype(np.float32)
+    lab[..., 0] *= 100.0 / 255.0  # OpenCV's 8-bit Lab: L in 0..255, a/b offset by 128
+    lab[..., 1:] -= 128.0
+    grey = lab[..., 0]
+    grad = np.hypot(cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3)) / 4
+    color = segments.mean(lab)
+    areas = segments.areas()
+    pairs, _, strength, step = segments.boundaries(grad, depth)
+    known = np.ones(segments.count, bool) if depth is None else \
+        segments.mean(np.isfinite(depth) & (depth > 0))[:, 0] >= cfg.depth_known
+    x0, y0, x1, y1 = bottom_roi((h, w), cfg.roi_size)
+    roi_counts = np.bincount(segments.labels[y0:y1, x0:x1].ravel(), minlength=segments.count)
+    seeds = [int(i) for i in np.flatnonzero(roi_counts >= cfg.seed_cover * (x1 - x0) * (y1 - y0))]
+    if not seeds:
+        seeds = [int(np.argmax(roi_counts))]
+    ratio = _colour_log_ratio(lab, np.isin(segments.labels, seeds), horizon_v, segments)
+    weights = areas[seeds].astype(float)
+    seed_color = (color[seeds] * weights[:, None]).sum(0) / weights.sum()
+    neighbours: dict[int, list[tuple[int, float, float]]] = {}
+    for (a, b), s, d in zip(pairs.tolist(), strength.tolist(), step.tolist()):
+        neighbours.setdefault(a, []).append((b, s, d))
+        neighbours.setdefault(b, []).append((a, s, d))
+    in_floor = np.zeros(segments.count, bool)
+    in_floor[seeds] = True
+    # Best-first growth: the most similar candidate joins first, so one leak cannot open a
+    # path for segments that would otherwise have been reached through better neighbours.
+    heap: list[tuple[float, int, int]] = []
+    grow_by_ratio = [False]
+
+    def push(src: int) -> None:
+        for nb, s, d in neighbours.get(src, []):
+            if in_floor[nb] or not known[nb] or d > cfg.depth_step or ratio[nb] < cfg.min_log_ratio:
+                continue
+            if grow_by_ratio[0]:
+                heapq.heappush(heap, (-float(ratio[nb]), nb, src))
+                continue
+            g = float(np.linalg.norm(color[nb] - seed_color))
+            loc = float(np.linalg.norm(color[nb] - color[src]))
+            if g <= cfg.global_color or (loc <= cfg.local_color and s <= cfg.edge):
+                heapq.heappush(heap, (min(g / cfg.global_color, loc / cfg.local_color), nb, src))
+
+    def grow() -> None:
+        for s in np.flatnonzero(in_floor):
+            push(int(s))
+        while heap:
+            _, nb, _ = heapq.heappop(heap)
+            if in_floor[nb]:
+                continue
+            in_floor[nb] = True
+            push(nb)
+
+    grow()
+    if cfg.second_pass_log_ratio is not None:
+        # The grown floor shows more of the floor's looks (far, lit, reflective parts) than the
+        # seeds: neighbours whose colours are clearly more floor-like than not join too.
+        ratio2 = _colour_log_ratio(lab, in_floor[segments.labels], horizon_v, segments)
+        seed_color = np.full(3, np.inf)  # the first pass's colour tests are done
+        ratio_ok = ratio2 >= cfg.second_pass_log_ratio
+        ratio = np.where(ratio_ok, ratio2, -np.inf)
+        grow_by_ratio[0] = True
+        grow()
+    mask = in_floor[segments.labels]
+    mask = _fill_small_holes(mask, cfg.fill_holes * h * w)
+    merged = [int(i) for i in np.flatnonzero(in_floor)]
+    floor_id = segments.count
+    masks = np.where(mask, floor_id, segments.labels).astype(np.int32)
+    return Floor(mask, (x0, y0, x1, y1), seeds, merged, masks, floor_id)
+
+
+def _colour_log_ratio(lab: np.ndarray, floor: np.ndarray, horizon_v: float | None, segments: Segments
+                      ) -> np.ndarray:
+    """(count,) mean log p(colour | floor) / p(colour | above the horizon) of each segment's
+    pixels, from 8x8x8-bin Lab histograms (add-one smoothed); zeros when the image shows
+    less than 5 % above the horizon."""
+    h = lab.shape[0]
+    top = int(np.clip(np.floor(horizon_v), 0, h)) if horizon_v is not None else 0
+    if top < 0.05 * h:
+        return np.zeros(segments.count)
+    q = np.clip(((lab + [0.0, 128.0, 128.0]) / [100.0 / 8, 256.0 / 8, 256.0 / 8]).astype(np.int32), 0, 7)
+    code = (q[..., 0] * 64 + q[..., 1] * 8 + q[..., 2])
+    p_floor = np.bincount(code[floor], minlength=512) + 1.0
+    p_other = np.bincount(code[:top].ravel(), minlength=512) + 1.0
+    log_ratio = np.log(p_floor / p_floor.sum()) - np.log(p_other / p_other.sum())
+    return segments.mean(log_ratio[code])[:, 0]
+
+
+def _fill_small_holes(mask: np.ndarray, max_area: float) -> np.ndarray:
+    """``mask`` with enclosed non-mask components smaller than ``max_area`` pixels filled."""
+    n, comp, stats, _ = cv2.connectedComponentsWithStats((~mask).astype(np.uint8), connectivity=4)
+    h, w = mask.shape
+    out = mask.copy()
+    for i in range(1, n):
+        x, y, bw, bh, area = stats[i]
+        touches_border = x == 0 or y == 0 or x + bw == w or y + bh == h
+        if area < max_area and not touches_border:
+            out[comp == i] = True
+    return out
+
+
+def floor_diagnostics(masks: np.ndarray, truth: np.ndarray, ignore: np.ndarray | None = None) -> dict[str, float]:
+    """The paper's Table 2 figures for one image.
+
+    Args:
+        masks: (H, W) int partition after merging (the floor one id).
+        truth: (H, W) bool ground-truth floor.
+        ignore: (H, W) bool pixels not scored.
+    Returns:
+        ``fragmentation``: masks lying mostly (> 50 %) inside the true floor; ``max_ratio``:
+        best IoU of one mask with the true floor; ``mask_dispersion``: variance of those
+        masks' areas as fractions of the image.
+    """
+    keep = ~ignore if ignore is not None else np.ones_like(truth)
+    ids = masks[keep]
+    t = truth[keep]
+    n = int(masks.max()) + 1
+    area = np.bincount(ids, minlength=n)
+    inside = np.bincount(ids, t.astype(np.int64), n)
+    inner = np.flatnonzero((area > 0) & (inside > 0.5 * area))
+    iou = inside / np.maximum(area + t.sum() - inside, 1)
+    fractions = area[inner] / keep.sum()
+    return {"fragmentation": float(len(inner)), "max_ratio": float(iou.max()) if n else 0.0,
+            "mask_dispersion": float(np.var(fractions)) if len(inner) else 0.0}

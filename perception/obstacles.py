@@ -1,0 +1,134 @@
+"""The obstacle module (paper, section 3.5): gap, dispersion and depth modules and their fusion.
+
+- gap: x = (top of the floor in the driving path − fused VP row) / image height; the paper's
+  linear SVM boundary −4.431 + 23.518·x = 0 (obstacle when x > 0.188).
+- dispersion: x = log10 Var(d) of the fused VPs of the multi-scale pyramid (Eq. 3); the paper's
+  boundary 0.6624·x − 1 = 0 (obstacle when Var(d) > 10^1.51 ≈ 32 px², in a 640-px-wide frame).
+- depth: the candidate masks are the segments that are not floor, minus those wholly above the
+  horizon (ceiling, upper walls, pictures for a low camera) and those without depth; candidates
+  nearer than the candidates' median depth are "in front". One of them is an obstacle in the
+  driving path when it covers enough of the path (the central third of the width, below the
+  horizon) and stands up from the floor (its height, from its depth, above ``min_height``:
+  floor fragments the floor module did not merge are flat and do not count).
+- fusion: (1, 1) → obstacle, (0, 0) → free, (1, 0) / (0, 1) → the depth module decides.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class LinearBoundary:
+    """A one-feature linear SVM: obstacle when ``weight · x + bias > 0``."""
+
+    weight: float
+    bias: float
+    source: str = ""  #: where it comes from (the paper, or a `train-obstacles` run)
+
+    def decide(self, x: float) -> bool:
+        return bool(self.weight * x + self.bias > 0)
+
+    @property
+    def threshold(self) -> float:
+        """The feature value on the boundary."""
+        return -self.bias / self.weight
+
+
+@dataclass(frozen=True)
+class ObstacleConfig:
+    """Boundaries and thresholds of the three modules."""
+
+    gap: LinearBoundary = LinearBoundary(23.518, -4.431, "paper Eq. 1")
+    dispersion: LinearBoundary = LinearBoundary(0.6624, -1.0, "paper Eq. 4")
+    #: The driving path: this band of the image width (fractions), below the horizon.
+    path_band: tuple[float, float] = (1 / 3, 2 / 3)
+    #: A candidate is in the path when it covers at least this share of the image there.
+    min_path_area: float = 0.003
+    #: Smallest height of an obstacle, in camera heights (9 cm for a camera 0.3 m up); not
+    #: tested with a depth of unknown scale.
+    min_height: float = 0.3
+
+
+@dataclass
+class Verdicts:
+    """Every intermediate value of the obstacle decision for one image."""
+
+    gap_x: float  #: gap feature
+    gap: bool
+    dispersion_x: float  #: log10 Var(d)
+    dispersion: bool
+    depth: bool
+    fused: bool
+    #: Obstacle masks in the driving path, nearest first: segment id, median depth, pixels.
+    obstacles: list[dict] = field(default_factory=list)
+    candidates: int = 0  #: candidate masks of the depth module
+    median_depth: float | None = None  #: the depth module's threshold
+
+
+def gap_feature(floor: np.ndarray, vp_v: float, band: tuple[float, float]) -> float:
+    """(top row of the floor in the driving path − ``vp_v``) / image height, ≥ 0.
+
+    The path is the column ``band`` of the (H, W) bool floor mask; no floor there: the gap is
+    (H − vp_v) / H, the largest possible.
+    """
+    h, w = floor.shape
+    cols = floor[:, int(band[0] * w): int(np.ceil(band[1] * w))]
+    rows = np.flatnonzero(cols.any(axis=1))
+    top = rows[0] if len(rows) else h
+    return float(max(0.0, (top - vp_v) / h))
+
+
+def fuse(gap: bool, dispersion: bool, depth: bool) -> bool:
+    """The paper's fusion rule: agreement decides; on disagreement the depth module does."""
+    return gap if gap == dispersion else depth
+
+
+def depth_module(masks: np.ndarray, floor_id: int, depth: np.ndarray, horizon_v: float, focal_px: float,
+                 cfg: ObstacleConfig, height_unit: float | None = 1.0) -> tuple[bool, list[dict], int, float | None]:
+    """The depth module on the partition ``masks`` (H, W) whose floor is ``floor_id``.
+
+    Args:
+        depth: (H, W) larger = farther, NaN unknown.
+        height_unit: camera heights per depth unit (1 for the geometric backend without a camera
+            height, 1 / h for metres with the camera h metres up); None: depth of unknown
+            scale, no height test.
+    Returns:
+        verdict, obstacles in the path (nearest first), number of candidates, median depth.
+    """
+    h, w = masks.shape
+    n = int(masks.max()) + 1
+    ids = masks.ravel()
+    d = depth.ravel()
+    ok = np.isfinite(d) & (d > 0)
+    rows = np.repeat(np.arange(h), w)
+    below = rows >= horizon_v
+    cols = np.tile(np.arange(w), h)
+    path = below & (cols >= cfg.path_band[0] * w) & (cols < cfg.path_band[1] * w)
+    area_below = np.bincount(ids, below.astype(float), n)
+    in_path = np.bincount(ids, path.astype(float), n)
+    candidates = [i for i in range(n) if i != floor_id and area_below[i] > 0 and ok[ids == i].any()]
+    if not candidates:
+        return False, [], 0, None
+    order = np.argsort(ids, kind="stable")
+    bounds = np.searchsorted(ids[order], np.arange(n + 1))
+    median = {}
+    for i in candidates:
+        px = order[bounds[i]:bounds[i + 1]]
+        px = px[ok[px]]
+        median[i] = float(np.median(d[px]))
+    threshold = float(np.median(list(median.values())))
+    found = []
+    for i in candidates:
+        if median[i] >= threshold or in_path[i] < cfg.min_path_area * h * w:
+            continue
+        px = order[bounds[i]:bounds[i + 1]]
+        top, bottom = rows[px].min(), rows[px].max() + 1
+        height = (bottom - top) * median[i] / focal_px  # vertical world: upright at its depth
+        if height_unit is None or height * height_unit >= cfg.min_height:
+            found.append({"segment": int(i), "depth": median[i], "path_pixels": int(in_path[i]),
+                          "height": float(height)})
+    found.sort(key=lambda o: o["depth"])
+    return bool(found), found, len(candidates), threshold
