@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import csv
 import json
+import multiprocessing
 import os
 import time
 from collections import defaultdict
@@ -33,6 +34,9 @@ from perception.pipeline import PerceptionConfig, Perceiver
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 _worker: Perceiver | None = None
+#: Workers are spawned, not forked: a fork of a process running pycolmap / onnxruntime threads
+#: can deadlock.
+_SPAWN = multiprocessing.get_context("spawn")
 
 
 def read_rgb(path: Path) -> np.ndarray:
@@ -67,7 +71,7 @@ def perceive_all(jobs: list[tuple[Path, float | None]], cfg: PerceptionConfig, w
         _init(cfg)
         results = map(_perceive_one, jobs)
     else:
-        pool = ProcessPoolExecutor(workers, initializer=_init, initargs=(cfg,))
+        pool = ProcessPoolExecutor(workers, mp_context=_SPAWN, initializer=_init, initargs=(cfg,))
         results = pool.map(_perceive_one, jobs)
     try:
         for i, r in enumerate(results):

@@ -33,6 +33,9 @@ class SceneHint:
     focal_px: float | None = None
     camera_height_m: float | None = None
     floor: np.ndarray | None = None  #: (H, W) bool floor mask, once known
+    #: (H, W) float32 multi-view floor evidence in -1..1 (reconstruction.floor_homography), in
+    #: the input image's pixels; None: single image.
+    floor_evidence: np.ndarray | None = None
 
 
 class DepthBackend(Protocol):

@@ -44,6 +44,13 @@ class FloorConfig:
     #: Second pass: neighbours whose mean log ratio, against the histogram of the floor grown
     #: so far, is at least this join; None: no second pass.
     second_pass_log_ratio: float | None = 1.0
+    #: Multi-view floor evidence (+1 consistent with the floor plane, -1 not, 0 none; from a
+    #: posed neighbour frame): a segment with evidence on at least ``evidence_share`` of its
+    #: pixels joins when at least ``evidence_floor`` of them are consistent (whatever its
+    #: colour), and never joins when fewer than ``evidence_veto`` are.
+    evidence_share: float = 0.03
+    evidence_floor: float = 0.75
+    evidence_veto: float = 0.4
     #: Non-floor holes inside the floor smaller than this share of the image are filled.
     fill_holes: float = 0.002
 
@@ -69,7 +76,8 @@ def bottom_roi(shape: tuple[int, int], size: float) -> tuple[int, int, int, int]
 
 
 def detect_floor(rgb: np.ndarray, segments: Segments, depth: np.ndarray | None,
-                 horizon_v: float | None = None, cfg: FloorConfig = FloorConfig()) -> Floor:
+                 horizon_v: float | None = None, cfg: FloorConfig = FloorConfig(),
+                 evidence: np.ndarray | None = None) -> Floor:
     """Merge the segments of the (H, W, 3) uint8 RGB image into one floor mask.
 
     Args:
@@ -77,6 +85,7 @@ def detect_floor(rgb: np.ndarray, segments: Segments, depth: np.ndarray | None,
         depth: (H, W) larger = farther, NaN unknown (unknown depth never merges); None: no depth
             test.
         horizon_v: row of the horizon; None: no colour model of what is not floor.
+        evidence: (H, W) multi-view floor evidence in -1..1 (see ``FloorConfig``), or None.
     """
     h, w = segments.labels.shape
     lab = cv2.cvtColor(rgb, cv2.COLOR_RGB2LAB).astype(np.float32)
@@ -91,10 +100,21 @@ def detect_floor(rgb: np.ndarray, segments: Segments, depth: np.ndarray | None,
         segments.mean(np.isfinite(depth) & (depth > 0))[:, 0] >= cfg.depth_known
     x0, y0, x1, y1 = bottom_roi((h, w), cfg.roi_size)
     roi_counts = np.bincount(segments.labels[y0:y1, x0:x1].ravel(), minlength=segments.count)
-    seeds = [int(i) for i in np.flatnonzero(roi_counts >= cfg.seed_cover * (x1 - x0) * (y1 - y0))]
-    if not seeds:
-        seeds = [int(np.argmax(roi_counts))]
+    # Seeds cover enough of the ROI and reach the bottom of the image, as the floor in front of
+    # the robot does (an obstacle standing in the ROI does not touch the image's lower edge).
+    at_bottom = np.zeros(segments.count, bool)
+    at_bottom[segments.labels[h - 1, x0:x1]] = True
+    big = roi_counts >= cfg.seed_cover * (x1 - x0) * (y1 - y0)
+    seeds = [int(i) for i in np.flatnonzero(big & at_bottom)] or [int(np.argmax(roi_counts))]
     ratio = _colour_log_ratio(lab, np.isin(segments.labels, seeds), horizon_v, segments)
+    says_floor = np.zeros(segments.count, bool)
+    says_not = np.zeros(segments.count, bool)
+    if evidence is not None:
+        has = segments.mean(np.abs(evidence) > 0.3)[:, 0]
+        consistent = segments.mean(np.where(np.abs(evidence) > 0.3, evidence > 0.3, np.nan))[:, 0]
+        enough = has >= cfg.evidence_share
+        says_floor = enough & (np.nan_to_num(consistent) >= cfg.evidence_floor)
+        says_not = enough & (np.nan_to_num(consistent) < cfg.evidence_veto)
     weights = areas[seeds].astype(float)
     seed_color = (color[seeds] * weights[:, None]).sum(0) / weights.sum()
     neighbours: dict[int, list[tuple[int, float, float]]] = {}
@@ -110,7 +130,12 @@ def detect_floor(rgb: np.ndarray, segments: Segments, depth: np.ndarray | None,
 
     def push(src: int) -> None:
         for nb, s, d in neighbours.get(src, []):
-            if in_floor[nb] or not known[nb] or d > cfg.depth_step or ratio[nb] < cfg.min_log_ratio:
+            if in_floor[nb] or not known[nb] or d > cfg.depth_step or says_not[nb]:
+                continue
+            if says_floor[nb]:
+                heapq.heappush(heap, (-1.0, nb, src))
+                continue
+            if ratio[nb] < cfg.min_log_ratio:
                 continue
             if grow_by_ratio[0]:
                 heapq.heappush(heap, (-float(ratio[nb]), nb, src))
@@ -151,17 +176,17 @@ def detect_floor(rgb: np.ndarray, segments: Segments, depth: np.ndarray | None,
 def _colour_log_ratio(lab: np.ndarray, floor: np.ndarray, horizon_v: float | None, segments: Segments
                       ) -> np.ndarray:
     """(count,) mean log p(colour | floor) / p(colour | above the horizon) of each segment's
-    pixels, from 8x8x8-bin Lab histograms (add-one smoothed); zeros when the image shows
-    less than 5 % above the horizon."""
+    pixels, from 8x8x8-bin Lab histograms (a colour seen in neither scores 0, whatever the two
+    sample sizes); zeros when the image shows less than 5 % above the horizon."""
     h = lab.shape[0]
     top = int(np.clip(np.floor(horizon_v), 0, h)) if horizon_v is not None else 0
-    if top < 0.05 * h:
+    if top < 0.05 * h or not floor.any():
         return np.zeros(segments.count)
     q = np.clip(((lab + [0.0, 128.0, 128.0]) / [100.0 / 8, 256.0 / 8, 256.0 / 8]).astype(np.int32), 0, 7)
     code = (q[..., 0] * 64 + q[..., 1] * 8 + q[..., 2])
-    p_floor = np.bincount(code[floor], minlength=512) + 1.0
-    p_other = np.bincount(code[:top].ravel(), minlength=512) + 1.0
-    log_ratio = np.log(p_floor / p_floor.sum()) - np.log(p_other / p_other.sum())
+    p_floor = np.bincount(code[floor], minlength=512) / floor.sum()
+    p_other = np.bincount(code[:top].ravel(), minlength=512) / code[:top].size
+    log_ratio = np.log(p_floor + 1e-3) - np.log(p_other + 1e-3)
     return segments.mean(log_ratio[code])[:, 0]
 
 

@@ -1,7 +1,8 @@
 """The obstacle module (paper, section 3.5): gap, dispersion and depth modules and their fusion.
 
-- gap: x = (top of the floor in the driving path − fused VP row) / image height; the paper's
-  linear SVM boundary −4.431 + 23.518·x = 0 (obstacle when x > 0.188).
+- gap: x = (top of the floor in the driving path − fused VP row) / image height (per path
+  column, see :func:`gap_feature`); the paper's linear SVM boundary −4.431 + 23.518·x = 0
+  (obstacle when x > 0.188).
 - dispersion: x = log10 Var(d) of the fused VPs of the multi-scale pyramid (Eq. 3); the paper's
   boundary 0.6624·x − 1 = 0 (obstacle when Var(d) > 10^1.51 ≈ 32 px², in a 640-px-wide frame).
 - depth: the candidate masks are the segments that are not floor, minus those wholly above the
@@ -47,6 +48,9 @@ class ObstacleConfig:
     path_band: tuple[float, float] = (1 / 3, 2 / 3)
     #: A candidate is in the path when it covers at least this share of the image there.
     min_path_area: float = 0.003
+    #: The path ends this far ahead, in camera heights (3 m for a camera 0.3 m up); pixels
+    #: farther away are not in it. Not applied to depth of unknown scale.
+    lookahead: float = 10.0
     #: Smallest height of an obstacle, in camera heights (9 cm for a camera 0.3 m up); not
     #: tested with a depth of unknown scale.
     min_height: float = 0.3
@@ -68,17 +72,24 @@ class Verdicts:
     median_depth: float | None = None  #: the depth module's threshold
 
 
-def gap_feature(floor: np.ndarray, vp_v: float, band: tuple[float, float]) -> float:
-    """(top row of the floor in the driving path − ``vp_v``) / image height, ≥ 0.
+def gap_feature(floor: np.ndarray, vp_v: float, band: tuple[float, float], share: float = 0.25) -> float:
+    """The gap between the floor ahead and the VP row, as a fraction of the image height (≥ 0).
 
-    The path is the column ``band`` of the (H, W) bool floor mask; no floor there: the gap is
-    (H − vp_v) / H, the largest possible.
+    In each column of the driving path (the column ``band`` of the (H, W) bool floor mask) the
+    floor in front ends where the floor connected to the image's bottom row stops; the gap of a
+    column is (that row − ``vp_v``) / H (a column without floor at the bottom: (H − vp_v) / H).
+    The feature is the gap that ``share`` of the path's columns exceed, so an obstacle across a
+    quarter of the path widens it even when the floor shows on both sides of it (the paper
+    takes the top of the floor mask: ``share`` = 1).
     """
     h, w = floor.shape
     cols = floor[:, int(band[0] * w): int(np.ceil(band[1] * w))]
-    rows = np.flatnonzero(cols.any(axis=1))
-    top = rows[0] if len(rows) else h
-    return float(max(0.0, (top - vp_v) / h))
+    # Rows from the bottom up while the floor lasts: the first non-floor row above the bottom run.
+    blocked = ~cols[::-1]
+    run = np.where(blocked.any(axis=0), blocked.argmax(axis=0), h)
+    top = h - run
+    gaps = np.maximum(0.0, (top - vp_v) / h)
+    return float(np.quantile(gaps, 1.0 - share))
 
 
 def fuse(gap: bool, dispersion: bool, depth: bool) -> bool:
@@ -107,6 +118,8 @@ def depth_module(masks: np.ndarray, floor_id: int, depth: np.ndarray, horizon_v:
     below = rows >= horizon_v
     cols = np.tile(np.arange(w), h)
     path = below & (cols >= cfg.path_band[0] * w) & (cols < cfg.path_band[1] * w)
+    if height_unit is not None:
+        path &= ok & (np.nan_to_num(d, nan=np.inf) * height_unit <= cfg.lookahead)
     area_below = np.bincount(ids, below.astype(float), n)
     in_path = np.bincount(ids, path.astype(float), n)
     candidates = [i for i in range(n) if i != floor_id and area_below[i] > 0 and ok[ids == i].any()]
@@ -118,7 +131,10 @@ def depth_module(masks: np.ndarray, floor_id: int, depth: np.ndarray, horizon_v:
     for i in candidates:
         px = order[bounds[i]:bounds[i + 1]]
         px = px[ok[px]]
-        median[i] = float(np.median(d[px]))
+        # A candidate reaching into the path is as near as its part in the path (a side wall is
+        # near beside the robot but far where it meets the path).
+        in_p = px[path[px]]
+        median[i] = float(np.median(d[in_p] if len(in_p) >= cfg.min_path_area * h * w else d[px]))
     threshold = float(np.median(list(median.values())))
     found = []
     for i in candidates:

@@ -1,8 +1,8 @@
 """One image in, the paper's floor, vanishing points and obstacle verdicts out (section 3).
 
 Everything is computed at two working sizes: straight edges at ``edge_width`` pixels across
-(vanishing points need the detail) and segments, floor, depth and obstacles at
-``analysis_width``. Every pixel coordinate and mask in :class:`Perception` is in the analysis
+(vanishing points need the detail) and segments, floor, depth, obstacles and the multi-scale
+pyramid's degraded images at ``analysis_width``. Every pixel coordinate and mask in :class:`Perception` is in the analysis
 frame; ``scale`` converts to the input image's pixels.
 """
 
@@ -48,6 +48,9 @@ class PerceptionConfig:
     #: model is the better one) or the edge VP. None: the depth VP for model depth backends, the
     #: edge VP for the geometric one (whose far point only follows the floor's reach).
     outside_keeps: str | None = None
+    #: A VP whose ray is more than this far off the optical axis (horizontally) is never the
+    #: forward one (a lateral VP); with none left the forward VP is (image centre, horizon).
+    max_forward_deg: float = 50.0
     min_floor_for_depth_vp: float = 0.02
 
 
@@ -131,7 +134,10 @@ class Perceiver:
         lap("depth")
         segments = self.segmenter.segment(small)
         lap("segmentation")
-        floor = detect_floor(small, segments, depth.depth, horizon, cfg.floor)
+        evidence = None
+        if hint.floor_evidence is not None:
+            evidence = cv2.resize(hint.floor_evidence.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA)
+        floor = detect_floor(small, segments, depth.depth, horizon, cfg.floor, evidence)
         lap("floor")
         if self.depth.uses_floor:
             scene.floor = floor.mask
@@ -142,14 +148,19 @@ class Perceiver:
             depth_for_vp = np.full_like(depth.depth, np.nan)  # the floor says nothing about "far"
         else:
             depth_for_vp = depth.depth
-        edge_pt, dvp, fused, region = self._fuse(found, depth_for_vp, row, (h, w))
+        reach = np.tan(np.radians(cfg.max_forward_deg)) * scene.focal_px
+        forward = [(p, s) for p, s in found if abs(p[0] - w / 2) <= reach]
+        edge_pt, dvp, fused, region = self._fuse(forward, depth_for_vp, row, (h, w))
         if fused is None:
             fused = np.array([w / 2.0, horizon])
         lap("fusion_vp")
+        # The pyramid's scales degrade the analysis-size image (4x cheaper than the edge size).
         pyramid = [fused]
+        grey_small = cv2.cvtColor(small, cv2.COLOR_RGB2GRAY)
         for s in PYRAMID_SCALES[1:]:
-            e = edge_vp(degrade(grey, s), focal / to_small if focal else None, cfg.edge_vp)
-            _, _, p, _ = self._fuse(_scaled_vps(e, to_small), degrade(depth_for_vp, s), row, (h, w))
+            e = edge_vp(degrade(grey_small, s), focal, cfg.edge_vp)
+            ahead = [(p, s) for p, s in _scaled_vps(e, 1.0) if abs(p[0] - w / 2) <= reach]
+            _, _, p, _ = self._fuse(ahead, degrade(depth_for_vp, s), row, (h, w))
             pyramid.append(p if p is not None else fused)
         pyramid_vps = np.stack(pyramid)
         var_d = pairwise_distance_variance(pyramid_vps, w)

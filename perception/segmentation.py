@@ -122,14 +122,24 @@ def _compact(labels: np.ndarray) -> np.ndarray:
     return inverse.reshape(labels.shape).astype(np.int32)
 
 
-def masks_to_segments(masks: list[np.ndarray], shape: tuple[int, int]) -> Segments:
-    """Paint overlapping boolean masks into a partition: larger masks first, smaller on top;
-    pixels no mask covers become segments of their own, one per connected component."""
+def masks_to_segments(masks: list[np.ndarray], shape: tuple[int, int], min_area: float = 0.0005) -> Segments:
+    """Paint overlapping boolean masks into a partition: larger masks first, smaller on top.
+    Pixels no mask covers become segments of their own, one per connected component, except
+    slivers (mask borders: gone after a 5x5 erosion, or smaller than ``min_area`` of the image),
+    which join the segment they touch most."""
     labels = np.full(shape, -1, np.int32)
     for i, m in enumerate(sorted(masks, key=lambda m: -int(m.sum()))):
         labels[m] = i
     rest = labels < 0
     if rest.any():
-        n, comp = cv2.connectedComponents(rest.astype(np.uint8), connectivity=4)
-        labels[rest] = len(masks) + comp[rest]
+        n, comp, stats, _ = cv2.connectedComponentsWithStats(rest.astype(np.uint8), connectivity=4)
+        for c in range(1, n):
+            part = comp == c
+            ring = cv2.dilate(part.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool) & ~part
+            touching = labels[ring & (labels >= 0)]
+            thin = not cv2.erode(part.astype(np.uint8), np.ones((5, 5), np.uint8)).any()
+            if (thin or stats[c, cv2.CC_STAT_AREA] < min_area * labels.size) and len(touching):
+                labels[part] = np.bincount(touching).argmax()
+            else:
+                labels[part] = len(masks) + c
     return Segments(_compact(labels))

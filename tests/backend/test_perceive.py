@@ -1,0 +1,125 @@
+"""The perceive stage in the store, and the perception commands (eval floor|vp|obstacles,
+train-obstacles) with their figures and their errors."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import cv2
+import numpy as np
+
+from backend.cli import main
+from backend.perceive import PerceiveConfig, _key, horizon_row
+from backend.workspace import Workspace
+
+
+def _detections(ws, site="s", version="v1"):
+    store = Workspace(ws).store()
+    with store.reader() as con:
+        vid = store.require_version(con, site, version)
+        return con.execute("SELECT frame_idx, module, verdict, feature, \"values\", artifact FROM detections "
+                           "WHERE version_id = ? ORDER BY frame_idx, module", [vid]).fetchall()
+
+
+def test_perceive_stage_stores_every_module_and_resumes(small_drive, tmp_path, capsys):
+    src = tmp_path / "drive"
+    src.mkdir()
+    for i in range(10):
+        shutil.copy(small_drive / "v1" / f"frame-{i:06d}.color.png", src / f"frame-{i:06d}.color.png")
+    shutil.copy(small_drive / "v1" / "camera-intrinsics.txt", src)
+    ws = tmp_path / "ws"
+    assert main(["--workspace", str(ws), "ingest", "s", "v1", str(src), "--fps", "0", "--blur-ratio", "0"]) == 0
+    # A frame already perceived by a run that was killed: its cached result is used as it is.
+    version_dir = Workspace(ws).version_dir("s", "v1")
+    cache = version_dir / "perception" / f"cache-{_key(PerceiveConfig())}"
+    cache.mkdir(parents=True)
+    (cache / "frame-3.json").write_text(json.dumps({"idx": 3, "error": "marker from the killed run"}))
+    assert main(["--workspace", str(ws), "process", "s", "v1"]) == 0
+    out = capsys.readouterr()
+    assert "perceive: done" in out.out and "marker from the killed run" in out.err
+    rows = _detections(ws)
+    modules = {(i, m) for i, m, *_ in rows}
+    assert {m for i, m in modules if i == 0} == {"floor", "vp", "gap", "dispersion", "depth", "fused"}
+    assert [r for r in rows if r[0] == 3] == [(3, "fused", None, None, '{"error": "marker from the killed run"}', None)]
+    fused = {i: (verdict, json.loads(values), artifact) for i, m, verdict, _, values, artifact in rows if m == "fused"}
+    vp = {i: json.loads(values) for i, m, _, _, values, _ in rows if m == "vp"}
+    assert fused[0][1]["modules"] == [fused[0][1]["modules"][0], fused[0][1]["modules"][1], fused[0][1]["modules"][2]]
+    assert vp[0]["horizon_source"] == "hint"  # from the pose: the world is Z up
+    assert abs(vp[0]["horizon_v"] - 103) < 4  # 4 degrees down at f = 125 px (320 px wide): 120 - 17
+    labels = cv2.imread(str(version_dir / next(a for i, m, *_, a in rows if m == "floor" and i == 0)), -1)
+    assert labels.shape == (240, 320) and set(np.unique(labels)) <= {0, 1, 4}
+    assert (version_dir / fused[0][2]).exists() and not cache.exists()
+    assert main(["--workspace", str(ws), "process", "s", "v1"]) == 0
+    assert "perceive: already done" in capsys.readouterr().out
+
+
+def test_horizon_of_a_level_and_a_pitched_camera():
+    level = np.array([[0, -1, 0, 0], [0, 0, -1, 0], [1, 0, 0, 0]], float)  # looking along +x, z up
+    assert horizon_row(level, 500, 240) == 240
+    c, s = np.cos(np.radians(10)), np.sin(np.radians(10))
+    pitched = np.array([[1, 0, 0], [0, c, -s], [0, s, c]]) @ level[:, :3]  # tilted 10 degrees down
+    assert abs(horizon_row(np.c_[pitched, np.zeros(3)], 500, 240) - (240 - 500 * np.tan(np.radians(10)))) < 1e-6
+    down = np.array([[1, 0, 0, 0], [0, -1, 0, 0], [0, 0, -1, 0]], float)  # straight down
+    assert horizon_row(down, 500, 240) is None
+
+
+def test_eval_obstacles_and_train_obstacles(small_drive, tmp_path, capsys):
+    out = tmp_path / "ob.json"
+    assert main(["eval", "obstacles", str(small_drive / "v1"), "--limit", "8", "--json", str(out)]) == 0
+    r = json.loads(out.read_text())
+    assert r["frames"] == 8 and {"precision", "recall", "accuracy", "f1", "seconds_per_frame"} <= set(r)
+    assert set(r["per_module"]) == {"gap", "dispersion", "depth", "gap+dispersion", "gap+depth", "dispersion+depth",
+                                    "fused"}
+    assert "fused" in capsys.readouterr().out
+    b = tmp_path / "boundaries.json"
+    assert main(["train-obstacles", str(small_drive / "v1"), str(small_drive / "v2"), "--out", str(b)]) == 0
+    doc = json.loads(b.read_text())
+    assert doc["provenance"]["frames"] == 96 and doc["gap"]["weight"] != 0 and "train-obstacles" in doc["gap"]["source"]
+    assert main(["train-obstacles", str(small_drive / "v1"), "--out", str(b)]) == 2  # exists, not replaced
+    assert "pass --force" in capsys.readouterr().err
+    assert main(["eval", "obstacles", str(small_drive / "v1"), "--limit", "4", "--boundaries", str(b)]) == 0
+
+
+def test_eval_floor_and_vp_on_synthetic_datasets(tmp_path, capsys):
+    from synthetic import corridor  # tests/support/synthetic.py
+
+    floor = tmp_path / "floor"
+    for sub in ("images", "masks", "ignore_masks"):
+        (floor / sub).mkdir(parents=True)
+    york = tmp_path / "york"
+    (york / "images").mkdir(parents=True)
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    gt = {"K": K.tolist(), "images": {}}
+    for i, vp in enumerate([(352.0, 200.0), (300.0, 230.0)]):
+        rgb, mask = corridor(vp=vp, seed=i)
+        name = f"hall_01_f{i:06d}"
+        cv2.imwrite(str(floor / "images" / f"{name}.jpg"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+        cv2.imwrite(str(floor / "masks" / f"{name}.png"), mask.astype(np.uint8) * 255)
+        ignore = np.zeros_like(mask)
+        ignore[-10:] = True
+        cv2.imwrite(str(floor / "ignore_masks" / f"{name}.png"), ignore.astype(np.uint8) * 255)
+        cv2.imwrite(str(york / "images" / f"{name}.jpg"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+        d = np.linalg.inv(K) @ [vp[0], vp[1], 1.0]
+        d = d * [1, -1, 1] / np.linalg.norm(d)
+        gt["images"][name] = {"vp_directions_cam_yup": [d.tolist(), [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]}
+    (york / "ground_truth.json").write_text(json.dumps(gt))
+    out = tmp_path / "floor.json"
+    assert main(["eval", "floor", str(floor), "--json", str(out)]) == 0
+    r = json.loads(out.read_text())
+    assert r["images"] == 2 and r["f1"] > 0.95 and r["per_group"]["hall_01"]["images"] == 2
+    assert {"precision", "recall", "accuracy", "iou", "fragmentation", "max_ratio", "mask_dispersion",
+            "seconds_per_image"} <= set(r)
+    out = tmp_path / "vp.json"
+    assert main(["eval", "vp", str(york), "--json", str(out)]) == 0
+    r = json.loads(out.read_text())
+    assert r["images"] == 2 and r["median_deg"] < 2.0 and r["per_method"]["edge"]["median_deg"] < 0.5
+    assert set(r["per_method"]) == {"fused", "edge", "depth"}
+    capsys.readouterr()
+    assert main(["eval", "floor", str(tmp_path)]) == 2
+    assert "no images/" in capsys.readouterr().err
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "labels.csv").write_text("image,obstacle\nx.png,yes\n")
+    assert main(["eval", "obstacles", str(tmp_path / "bad")]) == 2
+    err = capsys.readouterr().err
+    assert "labels.csv:2: obstacle must be 0 or 1" in err and "Traceback" not in err
