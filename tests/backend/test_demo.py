@@ -34,7 +34,7 @@ def test_demo_end_to_end(tmp_path, capsys):
     cmd = [sys.executable, "-m", "backend.cli", "--workspace", str(ws), "demo", "--no-view"]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr
-    assert "stages done: ingest, pose" in out.stdout
+    assert "stages done: ingest, pose, perceive" in out.stdout
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert again.returncode == 0 and "rendering" not in again.stderr  # nothing re-rendered or re-run
 
@@ -44,11 +44,14 @@ def test_demo_end_to_end(tmp_path, capsys):
     assert site["name"] == "demo" and [v["name"] for v in site["versions"]] == ["v1", "v2"]
     for v in site["versions"]:
         assert {"name", "frames", "registered", "stages_done"} <= set(v)
-        assert v["frames"] == 48 and v["registered"] == 48 and v["stages_done"] == ["ingest", "pose"]
+        assert v["frames"] == 48 and v["registered"] == 48 and v["stages_done"] == ["ingest", "pose", "perceive"]
     store = Workspace(ws).store()
     with store.reader() as con:
         assert con.execute("SELECT stage, count(*) FROM runs WHERE status = 'done' GROUP BY 1 ORDER BY 1"
-                           ).fetchall() == [("ingest", 2), ("pose", 2)]
+                           ).fetchall() == [("ingest", 2), ("perceive", 2), ("pose", 2)]
+        # Every frame of both versions perceived, each module stored (issue 4).
+        assert con.execute("SELECT module, count(*) FROM detections GROUP BY 1 ORDER BY 1").fetchall() == [
+            (m, 96) for m in sorted(("floor", "vp", "gap", "dispersion", "depth", "fused"))]
 
     for version in ("v1", "v2"):
         frames, n_points, alignment, (n_obs, n_tracked) = _poses(ws, version)
