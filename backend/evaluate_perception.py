@@ -6,19 +6,16 @@ Dataset layouts (``../shared/docs/DESIGN.md``):
 - obstacles: a labelled image folder, ``labels.csv`` (``image,obstacle[,sparse]``) with the
   images in ``images/`` or beside it (the demo drive's sequence folders), optional
   ``camera-intrinsics.txt``.
-Images are perceived in two worker processes (one Perceiver each).
+Images are perceived in two worker processes (:mod:`backend.perception_pool`).
 """
 
 from __future__ import annotations
 
 import csv
 import json
-import multiprocessing
-import os
 import time
 from collections import defaultdict
 from collections.abc import Callable, Iterable
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -26,17 +23,14 @@ import cv2
 import numpy as np
 
 from backend.errors import MapreviewError
+from backend.perception_pool import perception_map, perceiver
 from perception.depth import SceneHint
 from perception.floor import floor_diagnostics
 from perception.image import PerceptionError
 from perception.obstacles import fuse
-from perception.pipeline import PerceptionConfig, Perceiver
+from perception.pipeline import PerceptionConfig
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
-_worker: Perceiver | None = None
-#: Workers are spawned, not forked: a fork of a process running pycolmap / onnxruntime threads
-#: can deadlock.
-_SPAWN = multiprocessing.get_context("spawn")
 
 
 def read_rgb(path: Path) -> np.ndarray:
@@ -48,39 +42,19 @@ def read_rgb(path: Path) -> np.ndarray:
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
-def _init(cfg: PerceptionConfig) -> None:
-    global _worker
-    cv2.setNumThreads(1)
-    _worker = Perceiver(cfg)
-
-
 def _perceive_one(job: tuple[Path, float | None]):
     path, focal = job
     rgb = read_rgb(path)
     try:
-        return path, rgb.shape[:2], _worker(rgb, SceneHint(focal_px=focal), what=str(path))
+        return path, rgb.shape[:2], perceiver()(rgb, SceneHint(focal_px=focal), what=str(path))
     except PerceptionError as exc:
         raise MapreviewError(str(exc)) from None
 
 
-def perceive_all(jobs: list[tuple[Path, float | None]], cfg: PerceptionConfig, workers: int | None = None,
+def perceive_all(jobs: list[tuple[Path, float | None]], cfg: PerceptionConfig,
                  progress: Callable[[int, int], None] | None = None) -> Iterable:
     """(path, input (H, W), Perception) for each (path, focal px or None), in order."""
-    workers = workers or min(2, os.cpu_count() or 1)
-    if workers <= 1:
-        _init(cfg)
-        results = map(_perceive_one, jobs)
-    else:
-        pool = ProcessPoolExecutor(workers, mp_context=_SPAWN, initializer=_init, initargs=(cfg,))
-        results = pool.map(_perceive_one, jobs)
-    try:
-        for i, r in enumerate(results):
-            if progress:
-                progress(i + 1, len(jobs))
-            yield r
-    finally:
-        if workers > 1:
-            pool.shutdown(cancel_futures=True)
+    return perception_map(_perceive_one, jobs, cfg, progress=progress)
 
 
 def scores(tp: float, fp: float, fn: float, tn: float) -> dict[str, float]:

@@ -14,18 +14,16 @@ evidence from a posed neighbour frame warped onto it by the floor's homography
 
 Resumable: each frame's result is kept in ``VERSION/perception/cache-KEY/`` (KEY: the config)
 as it is computed, so a killed run continues where it stopped; the store is written once, with
-the run record, at the end. Frames are perceived by ``workers`` processes (default: 2).
+the run record, at the end. Frames are perceived by ``workers`` processes (default: 2;
+:mod:`backend.perception_pool`).
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import multiprocessing
-import os
 import shutil
 import uuid
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -34,12 +32,13 @@ import duckdb
 import numpy as np
 
 from backend.errors import MapreviewError
+from backend.perception_pool import perception_map, perceiver
 from backend.stage import Stage, StageContext, config_dict
 from perception.depth import SceneHint
 from reconstruction.floor_homography import floor_evidence, floor_homography
 from perception.image import PerceptionError
 from perception.overlay import draw_overlay
-from perception.pipeline import PerceptionConfig, Perceiver
+from perception.pipeline import PerceptionConfig
 
 MODULES = ("floor", "vp", "gap", "dispersion", "depth", "fused")
 
@@ -96,18 +95,6 @@ def is_done(ctx: StageContext) -> bool:
     return last["config"] == config_dict(ctx.config)
 
 
-_worker: Perceiver | None = None
-#: Workers are spawned, not forked: a fork of a process running pycolmap / onnxruntime threads
-#: can deadlock.
-_SPAWN = multiprocessing.get_context("spawn")
-
-
-def _init(cfg: PerceptionConfig) -> None:
-    global _worker
-    cv2.setNumThreads(1)
-    _worker = Perceiver(cfg)
-
-
 def _perceive_frame(job: dict) -> dict:
     """Perceive one frame, write its files, and return its detections (JSON types)."""
     path, out_dir, idx = Path(job["path"]), Path(job["out_dir"]), job["idx"]
@@ -128,7 +115,7 @@ def _perceive_frame(job: dict) -> dict:
             if H is not None:
                 hint.floor_evidence = floor_evidence(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY), other, H, hint.horizon_v)
         try:
-            p = _worker(rgb, hint, what=str(path))
+            p = perceiver()(rgb, hint, what=str(path))
         except PerceptionError as exc:
             result = {"idx": idx, "error": str(exc)}
         else:
@@ -199,21 +186,11 @@ def run(ctx: StageContext) -> dict:
                 job.update(K=[[fx, 0, cx], [0, fy, cy], [0, 0, 1]], pose=T.tolist(),
                            neighbour={"path": str(ctx.version_dir / image_of[nb]), "pose": poses[nb].tolist()})
         jobs.append(job)
-    workers = cfg.workers or min(2, os.cpu_count() or 1)
     results: dict[int, dict] = {}
     bar = ctx.progress(len(jobs), "perceive")
     try:
-        if workers <= 1:
-            _init(cfg.perception)
-            for job in jobs:
-                results[job["idx"]] = _perceive_frame(job)
-                bar.update()
-        else:
-            with ProcessPoolExecutor(workers, mp_context=_SPAWN, initializer=_init, initargs=(cfg.perception,)) as pool:
-                for fut in as_completed([pool.submit(_perceive_frame, j) for j in jobs]):
-                    r = fut.result()
-                    results[r["idx"]] = r
-                    bar.update()
+        for r in perception_map(_perceive_frame, jobs, cfg.perception, cfg.workers, lambda done, total: bar.update()):
+            results[r["idx"]] = r
     finally:
         bar.close()
     failed = {i: r["error"] for i, r in results.items() if "error" in r}
@@ -249,7 +226,7 @@ def run(ctx: StageContext) -> dict:
     verdicts = {m: sum(bool(r["modules"][m][0]) for r in ok) for m in ("gap", "dispersion", "depth", "fused")}
     seconds = [sum(r["timings"].values()) for r in ok]
     summary = {"frames": len(results), "perceived": len(ok), "failed": len(failed), "obstacle_frames": verdicts,
-               "seconds_per_frame": float(np.mean(seconds)), "workers": workers, "posed_hints": sum(
+               "seconds_per_frame": float(np.mean(seconds)), "posed_hints": sum(
                    bool(j["hint"]) for j in jobs)}
     ctx.commit(write, summary)
     for old in out_root.iterdir():  # after the commit: older runs' files and this run's cache

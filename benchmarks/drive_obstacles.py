@@ -61,7 +61,8 @@ def main() -> None:
         if i in labels_png and gt_path.exists():
             gt = cv2.imread(str(gt_path), cv2.IMREAD_GRAYSCALE) > 0
             lab = cv2.imread(str(ws.version_dir(args.site, args.version) / labels_png[i]), cv2.IMREAD_UNCHANGED)
-            pred = cv2.resize((lab == Label.FLOOR).astype(np.uint8), gt.shape[::-1], interpolation=cv2.INTER_NEAREST) > 0
+            pred = cv2.resize((lab == Label.FLOOR).astype(np.uint8), gt.shape[::-1],
+                              interpolation=cv2.INTER_NEAREST) > 0
             f1s.append(2 * (pred & gt).sum() / max(pred.sum() + gt.sum(), 1))
     if f1s:
         result["floor_f1"] = float(np.mean(f1s))

@@ -1,9 +1,9 @@
 """One image in, the paper's floor, vanishing points and obstacle verdicts out (section 3).
 
 Everything is computed at two working sizes: straight edges at ``edge_width`` pixels across
-(vanishing points need the detail) and segments, floor, depth, obstacles and the multi-scale
-pyramid's degraded images at ``analysis_width``. Every pixel coordinate and mask in :class:`Perception` is in the analysis
-frame; ``scale`` converts to the input image's pixels.
+(vanishing points need the detail); segments, floor, depth, obstacles and the multi-scale
+pyramid's degraded images at ``analysis_width``. Every pixel coordinate and mask in
+:class:`Perception` is in the analysis frame; ``scale`` converts to the input image's pixels.
 """
 
 from __future__ import annotations
@@ -50,7 +50,7 @@ class PerceptionConfig:
     outside_keeps: str | None = None
     #: A VP whose ray is more than this far off the optical axis (horizontally) is never the
     #: forward one (a lateral VP); with none left the forward VP is (image centre, horizon).
-    max_forward_deg: float = 50.0
+    max_forward_deg: float = 80.0
     min_floor_for_depth_vp: float = 0.02
 
 
