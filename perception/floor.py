@@ -100,12 +100,16 @@ def detect_floor(rgb: np.ndarray, segments: Segments, depth: np.ndarray | None,
         segments.mean(np.isfinite(depth) & (depth > 0))[:, 0] >= cfg.depth_known
     x0, y0, x1, y1 = bottom_roi((h, w), cfg.roi_size)
     roi_counts = np.bincount(segments.labels[y0:y1, x0:x1].ravel(), minlength=segments.count)
-    # Seeds cover enough of the ROI and reach the bottom of the image, as the floor in front of
-    # the robot does (an obstacle standing in the ROI does not touch the image's lower edge).
+    # Seeds cover enough of the ROI and reach its lowest quarter, as the floor in front of the
+    # robot does (an obstacle standing in the ROI rarely reaches the image's lower edge).
     at_bottom = np.zeros(segments.count, bool)
-    at_bottom[segments.labels[h - 1, x0:x1]] = True
+    at_bottom[segments.labels[y1 - max(1, (y1 - y0) // 4):y1, x0:x1]] = True
     big = roi_counts >= cfg.seed_cover * (x1 - x0) * (y1 - y0)
     seeds = [int(i) for i in np.flatnonzero(big & at_bottom)] or [int(np.argmax(roi_counts))]
+    # The ROI's other large segments seed too when they look like those (floor further ahead).
+    first = (color[seeds] * areas[seeds, None]).sum(0) / areas[seeds].sum()
+    seeds += [int(i) for i in np.flatnonzero(big & ~at_bottom)
+              if np.linalg.norm(color[i] - first) <= cfg.global_color]
     ratio = _colour_log_ratio(lab, np.isin(segments.labels, seeds), horizon_v, segments)
     says_floor = np.zeros(segments.count, bool)
     says_not = np.zeros(segments.count, bool)
