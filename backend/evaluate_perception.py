@@ -248,9 +248,12 @@ def eval_obstacles(folder: Path, cfg: PerceptionConfig = PerceptionConfig(), *, 
               "per_module": per_module, "seconds_per_frame": float(np.mean(secs)), "per_image": per_image}
     if sparse_known:
         sp = np.array([bool(s) for s in data.sparse])
-        # Sparse-obstacle frames against the free frames (dense-obstacle frames left out).
-        result["sparse"] = score(fused, sp | ~truth)
-        result["dense"] = score(fused, ~sp)
+        # Sparse-obstacle frames against the free frames (dense-obstacle frames left out), and
+        # the other way round; a kind no frame has is left out.
+        if sp.any():
+            result["sparse"] = score(fused, sp | ~truth)
+        if (truth & ~sp).any():
+            result["dense"] = score(fused, ~sp)
     return result
 
 
