@@ -3,9 +3,13 @@ merging of segments adjacent to the floor whose depth is similar into one floor 
 
 Segments grow into the floor from those covering the square ROI at the bottom centre. A
 neighbour joins when the depth step across the shared boundary is small (a continuous
-surface) and either its colour is close to the seed floor's, or it is close to the floor
-segment it touches across a weak edge (shading and reflections change gradually). With the
-geometric depth backend the depth test is the floor plane's: it stops at the horizon.
+surface), its colours are not more typical of what lies above the horizon than of the floor,
+and either its colour is close to the seed floor's or it is close to the floor segment it
+touches across a weak edge (shading and reflections change gradually); a second pass adds
+neighbours clearly floor-coloured by the grown floor's own colours. With the geometric depth
+backend the depth test is the floor plane's: it stops at the horizon. Inside a drive,
+multi-view evidence (a neighbour frame warped by the floor's homography) overrides colour:
+segments that line up join, segments that do not never do.
 """
 
 from __future__ import annotations
@@ -107,9 +111,9 @@ def detect_floor(rgb: np.ndarray, segments: Segments, depth: np.ndarray | None,
     big = roi_counts >= cfg.seed_cover * (x1 - x0) * (y1 - y0)
     seeds = [int(i) for i in np.flatnonzero(big & at_bottom)] or [int(np.argmax(roi_counts))]
     # The ROI's other large segments seed too when they look like those (floor further ahead).
-    first = (color[seeds] * areas[seeds, None]).sum(0) / areas[seeds].sum()
+    near = (color[seeds] * areas[seeds, None]).sum(0) / areas[seeds].sum()
     seeds += [int(i) for i in np.flatnonzero(big & ~at_bottom)
-              if np.linalg.norm(color[i] - first) <= cfg.global_color]
+              if np.linalg.norm(color[i] - near) <= cfg.global_color]
     ratio = _colour_log_ratio(lab, np.isin(segments.labels, seeds), horizon_v, segments)
     says_floor = np.zeros(segments.count, bool)
     says_not = np.zeros(segments.count, bool)
@@ -119,56 +123,51 @@ def detect_floor(rgb: np.ndarray, segments: Segments, depth: np.ndarray | None,
         enough = has >= cfg.evidence_share
         says_floor = enough & (np.nan_to_num(consistent) >= cfg.evidence_floor)
         says_not = enough & (np.nan_to_num(consistent) < cfg.evidence_veto)
-    weights = areas[seeds].astype(float)
-    seed_color = (color[seeds] * weights[:, None]).sum(0) / weights.sum()
+    seed_color = (color[seeds] * areas[seeds, None]).sum(0) / areas[seeds].sum()
     neighbours: dict[int, list[tuple[int, float, float]]] = {}
     for (a, b), s, d in zip(pairs.tolist(), strength.tolist(), step.tolist()):
         neighbours.setdefault(a, []).append((b, s, d))
         neighbours.setdefault(b, []).append((a, s, d))
     in_floor = np.zeros(segments.count, bool)
     in_floor[seeds] = True
-    # Best-first growth: the most similar candidate joins first, so one leak cannot open a
-    # path for segments that would otherwise have been reached through better neighbours.
-    heap: list[tuple[float, int, int]] = []
-    grow_by_ratio = [False]
 
-    def push(src: int) -> None:
-        for nb, s, d in neighbours.get(src, []):
-            if in_floor[nb] or not known[nb] or d > cfg.depth_step or says_not[nb]:
-                continue
-            if says_floor[nb]:
-                heapq.heappush(heap, (-1.0, nb, src))
-                continue
-            if ratio[nb] < cfg.min_log_ratio:
-                continue
-            if grow_by_ratio[0]:
-                heapq.heappush(heap, (-float(ratio[nb]), nb, src))
-                continue
-            g = float(np.linalg.norm(color[nb] - seed_color))
-            loc = float(np.linalg.norm(color[nb] - color[src]))
-            if g <= cfg.global_color or (loc <= cfg.local_color and s <= cfg.edge):
-                heapq.heappush(heap, (min(g / cfg.global_color, loc / cfg.local_color), nb, src))
+    def grow(priority) -> None:
+        """Best-first growth: the most similar candidate (lowest ``priority(nb, src, edge)``,
+        None: may not join) joins first, so one leak cannot open a path for segments that
+        better neighbours would otherwise have reached."""
+        heap: list[tuple[float, int]] = []
 
-    def grow() -> None:
-        for s in np.flatnonzero(in_floor):
-            push(int(s))
+        def push(src: int) -> None:
+            for nb, edge, d in neighbours.get(src, []):
+                if in_floor[nb] or not known[nb] or d > cfg.depth_step or says_not[nb]:
+                    continue
+                p = -1.0 if says_floor[nb] else priority(nb, src, edge)
+                if p is not None:
+                    heapq.heappush(heap, (p, nb))
+
+        for src in np.flatnonzero(in_floor):
+            push(int(src))
         while heap:
-            _, nb, _ = heapq.heappop(heap)
-            if in_floor[nb]:
-                continue
-            in_floor[nb] = True
-            push(nb)
+            _, nb = heapq.heappop(heap)
+            if not in_floor[nb]:
+                in_floor[nb] = True
+                push(nb)
 
-    grow()
+    def by_colour(nb: int, src: int, edge: float) -> float | None:
+        if ratio[nb] < cfg.min_log_ratio:
+            return None
+        g = float(np.linalg.norm(color[nb] - seed_color))
+        loc = float(np.linalg.norm(color[nb] - color[src]))
+        if g <= cfg.global_color or (loc <= cfg.local_color and edge <= cfg.edge):
+            return min(g / cfg.global_color, loc / cfg.local_color)
+        return None
+
+    grow(by_colour)
     if cfg.second_pass_log_ratio is not None:
         # The grown floor shows more of the floor's looks (far, lit, reflective parts) than the
         # seeds: neighbours whose colours are clearly more floor-like than not join too.
         ratio2 = _colour_log_ratio(lab, in_floor[segments.labels], horizon_v, segments)
-        seed_color = np.full(3, np.inf)  # the first pass's colour tests are done
-        ratio_ok = ratio2 >= cfg.second_pass_log_ratio
-        ratio = np.where(ratio_ok, ratio2, -np.inf)
-        grow_by_ratio[0] = True
-        grow()
+        grow(lambda nb, src, edge: -float(ratio2[nb]) if ratio2[nb] >= cfg.second_pass_log_ratio else None)
     mask = in_floor[segments.labels]
     mask = _fill_small_holes(mask, cfg.fill_holes * h * w)
     merged = [int(i) for i in np.flatnonzero(in_floor)]
