@@ -8,9 +8,10 @@ values, at the analysis size) and ``frame-N.overlay.jpg`` (what the viewer's ins
 
 Inside a posed drive the geometry replaces guesses: each registered frame's horizon comes from
 its pose (the world is Z up after the pose stage), its focal length from the intrinsics, its
-camera height from its height above the floor (z = 0) when the scale is metric, and floor
+camera height from its height above the floor (z = 0) when the scale is metric, floor
 evidence from a posed neighbour frame warped onto it by the floor's homography
-(:mod:`reconstruction.floor_homography`; on the demo drive it lifts floor F1 from 0.50 to 0.73).
+(:mod:`reconstruction.floor_homography`; on the demo drive it lifts floor F1 from 0.50 to 0.80),
+and the SfM points it saw, which decide the depth module (elevated points in the path).
 
 Resumable: each frame's result is kept in ``VERSION/perception/cache-KEY/`` (KEY: the config)
 as it is computed, so a killed run continues where it stopped; the store is written once, with
@@ -158,6 +159,9 @@ def run(ctx: StageContext) -> dict:
         rows = con.execute("SELECT idx, image_path, registered, cam_from_world, camera_model, camera_params "
                            "FROM frames WHERE version_id = ? ORDER BY idx", [vid]).fetchall()
         rec = con.execute("SELECT alignment FROM reconstructions WHERE version_id = ?", [vid]).fetchone()
+        seen = con.execute("SELECT t.frame_idx, t.u, t.v, p.x, p.y, p.z FROM point_tracks t JOIN sparse_points p "
+                           "USING (version_id, point_id) WHERE t.version_id = ? ORDER BY t.frame_idx",
+                           [vid]).fetchnumpy()
     if not rows:
         raise MapreviewError(f"{ctx.site}/{ctx.version} has no frames; ingest a drive first")
     metric = rec is not None and json.loads(rec[0]).get("scale_source") not in (None, "none")
@@ -179,6 +183,12 @@ def run(ctx: StageContext) -> dict:
             centre_z = float(-(T[:, :3].T @ T[:, 3])[2])
             if metric and centre_z > 0.02:
                 hint["camera_height_m"] = centre_z
+            sel = seen["frame_idx"] == idx
+            if sel.any() and centre_z > 0:
+                # The points this frame saw: pixel, depth and height above the floor, in camera heights.
+                world = np.c_[seen["x"][sel], seen["y"][sel], seen["z"][sel]]
+                depth = (world @ T[2, :3] + T[2, 3]) / centre_z
+                hint["points"] = np.c_[seen["u"][sel], seen["v"][sel], depth, world[:, 2] / centre_z]
             nb = _floor_neighbour(idx, poses, centre_z)
             if nb is not None:
                 fx = params[0]

@@ -36,6 +36,9 @@ class SceneHint:
     #: (H, W) float32 multi-view floor evidence in -1..1 (reconstruction.floor_homography), in
     #: the input image's pixels; None: single image.
     floor_evidence: np.ndarray | None = None
+    #: (N, 4) reconstructed points seen in the image: u, v (input pixels), depth along the
+    #: optical axis and height above the floor, both in camera heights; None: single image.
+    points: np.ndarray | None = None
 
 
 class DepthBackend(Protocol):

@@ -5,7 +5,8 @@
   (obstacle when x > 0.188).
 - dispersion: x = log10 Var(d) of the fused VPs of the multi-scale pyramid (Eq. 3); the paper's
   boundary 0.6624·x − 1 = 0 (obstacle when Var(d) > 10^1.51 ≈ 32 px², in a 640-px-wide frame).
-- depth: the candidate masks are the segments that are not floor, minus those wholly above the
+- depth (inside a drive, with reconstructed points: elevated points in the path decide; else):
+  the candidate masks are the segments that are not floor, minus those wholly above the
   horizon (ceiling, upper walls, pictures for a low camera) and those without depth; candidates
   nearer than the candidates' median depth are "in front". One of them is an obstacle in the
   driving path when it covers enough of the path (the central third of the width, below the
@@ -54,6 +55,15 @@ class ObstacleConfig:
     #: Smallest height of an obstacle, in camera heights (9 cm for a camera 0.3 m up); not
     #: tested with a depth of unknown scale.
     min_height: float = 0.3
+    #: Inside a drive, reconstructed 3D points decide instead of the masks' median depth: an
+    #: obstacle when at least ``min_points`` points seen in the path lie within the lookahead
+    #: and between ``point_min_height`` and ``point_max_height`` camera heights above the
+    #: floor (6 cm .. 1.2 m for a camera 0.3 m up), in frames that see at least
+    #: ``points_needed`` points at all.
+    min_points: int = 1
+    point_min_height: float = 0.2
+    point_max_height: float = 4.0
+    points_needed: int = 20
 
 
 @dataclass
@@ -68,7 +78,7 @@ class Verdicts:
     fused: bool
     #: Obstacle masks in the driving path, nearest first: segment id, median depth, pixels.
     obstacles: list[dict] = field(default_factory=list)
-    candidates: int = 0  #: candidate masks of the depth module
+    candidates: int = 0  #: candidate masks of the depth module (with 3D points: points in the path)
     median_depth: float | None = None  #: the depth module's threshold
 
 
@@ -98,7 +108,8 @@ def fuse(gap: bool, dispersion: bool, depth: bool) -> bool:
 
 
 def depth_module(masks: np.ndarray, floor_id: int, depth: np.ndarray, horizon_v: float, focal_px: float,
-                 cfg: ObstacleConfig, height_unit: float | None = 1.0) -> tuple[bool, list[dict], int, float | None]:
+                 cfg: ObstacleConfig, height_unit: float | None = 1.0, points: np.ndarray | None = None
+                 ) -> tuple[bool, list[dict], int, float | None]:
     """The depth module on the partition ``masks`` (H, W) whose floor is ``floor_id``.
 
     Args:
@@ -106,9 +117,14 @@ def depth_module(masks: np.ndarray, floor_id: int, depth: np.ndarray, horizon_v:
         height_unit: camera heights per depth unit (1 for the geometric backend without a camera
             height, 1 / h for metres with the camera h metres up); None: depth of unknown
             scale, no height test.
+        points: (N, 4) reconstructed points seen in this image: u, v (pixels of ``masks``),
+            depth along the optical axis and height above the floor, both in camera heights;
+            with enough of them they decide (see ``ObstacleConfig.min_points``).
     Returns:
         verdict, obstacles in the path (nearest first), number of candidates, median depth.
     """
+    if points is not None and len(points) >= cfg.points_needed:
+        return _points_verdict(masks, floor_id, points, horizon_v, cfg)
     h, w = masks.shape
     n = int(masks.max()) + 1
     ids = masks.ravel()
@@ -148,3 +164,24 @@ def depth_module(masks: np.ndarray, floor_id: int, depth: np.ndarray, horizon_v:
                           "height": float(height)})
     found.sort(key=lambda o: o["depth"])
     return bool(found), found, len(candidates), threshold
+
+
+def _points_verdict(masks: np.ndarray, floor_id: int, points: np.ndarray, horizon_v: float, cfg: ObstacleConfig
+                    ) -> tuple[bool, list[dict], int, float | None]:
+    """The depth module from 3D points: elevated points in the path within the lookahead. The
+    segments they fall on (the floor's excepted) are the obstacle masks, nearest first."""
+    h, w = masks.shape
+    u, v, z, height = points.T
+    # In 3D the height test replaces "below the horizon": a chair's seat above the camera counts.
+    in_path = (u >= cfg.path_band[0] * w) & (u < cfg.path_band[1] * w) & (v >= 0) & (v < h) & \
+        (z > 0) & (z <= cfg.lookahead) & (height >= cfg.point_min_height) & (height <= cfg.point_max_height)
+    hits = points[in_path]
+    found: dict[int, dict] = {}
+    for pu, pv, pz, ph in hits:
+        seg = int(masks[min(h - 1, int(pv)), min(w - 1, int(pu))])
+        if seg != floor_id:
+            o = found.setdefault(seg, {"segment": seg, "depth": float(pz), "path_pixels": 0, "height": float(ph),
+                                       "points": 0})
+            o["depth"], o["height"] = min(o["depth"], float(pz)), max(o["height"], float(ph))
+            o["points"] += 1
+    return len(hits) >= cfg.min_points, sorted(found.values(), key=lambda o: o["depth"]), len(hits), None

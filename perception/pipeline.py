@@ -171,8 +171,12 @@ class Perceiver:
         # Camera heights per depth unit, for the depth module's height test (None: unknown scale).
         h_cam = hint.camera_height_m
         unit = 1.0 / h_cam if (depth.metric and h_cam) else (1.0 if depth.source == "geometric" else None)
+        points = None
+        if hint.points is not None:
+            points = np.asarray(hint.points, float).copy()
+            points[:, :2] /= scale
         d_verdict, in_path, n_cand, median = depth_module(floor.masks, floor.floor_id, depth.depth, horizon,
-                                                        scene.focal_px, oc, unit)
+                                                        scene.focal_px, oc, unit, points)
         g, dsp = oc.gap.decide(gap_x), oc.dispersion.decide(disp_x)
         verdicts = Verdicts(gap_x, g, disp_x, dsp, d_verdict, fuse(g, dsp, d_verdict), in_path, n_cand, median)
         labels = np.full((h, w), Label.OTHER, np.uint8)

@@ -67,3 +67,24 @@ def test_depth_module_finds_the_box_and_never_the_picture():
     masks, depth = _scene(with_box=False)
     verdict, found, _, _ = depth_module(masks, 0, depth, 40.0, 100.0, cfg, height_unit=1.0)
     assert not verdict and found == []
+
+
+def test_inside_a_drive_elevated_points_in_the_path_decide():
+    cfg = ObstacleConfig(lookahead=10.0, points_needed=20)
+    masks, depth = _scene(with_box=False)
+    # 20 points on the floor ahead (height 0), in the path: no obstacle.
+    floor_pts = np.c_[np.full(20, 75.0), np.linspace(60, 110, 20), np.full(20, 3.0), np.zeros(20)]
+    verdict, found, n, _ = depth_module(masks, 0, depth, 40.0, 100.0, cfg, 1.0, floor_pts)
+    assert not verdict and n == 0
+    # One point 0.5 camera heights up, 2 heights ahead, in the path: an obstacle, on the far wall's mask.
+    up = np.vstack([floor_pts, [75.0, 45.0, 2.0, 0.5]])
+    verdict, found, n, _ = depth_module(masks, 0, depth, 40.0, 100.0, cfg, 1.0, up)
+    assert verdict and n == 1 and found[0]["segment"] == 1 and found[0]["points"] == 1
+    far = np.vstack([floor_pts, [75.0, 45.0, 12.0, 0.5]])  # beyond the lookahead
+    side = np.vstack([floor_pts, [5.0, 45.0, 2.0, 0.5]])  # outside the path's columns
+    high = np.vstack([floor_pts, [75.0, 45.0, 2.0, 6.0]])  # above 4 camera heights (a ceiling lamp)
+    for pts in (far, side, high):
+        assert not depth_module(masks, 0, depth, 40.0, 100.0, cfg, 1.0, pts)[0]
+    # Too few points in the frame: the masks' median depth decides, as for a single image.
+    masks_box, depth_box = _scene(with_box=True)
+    assert depth_module(masks_box, 0, depth_box, 40.0, 100.0, cfg, 1.0, up[:5])[0]
