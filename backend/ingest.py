@@ -20,6 +20,7 @@ import cv2
 import duckdb
 
 from backend.errors import MapreviewError
+from backend.perceive import PERCEPTION_DIR
 from backend.pose import POSE_TABLES
 from backend.stage import Stage, StageContext, config_dict
 from reconstruction.frames import (
@@ -136,6 +137,8 @@ def run(ctx: StageContext) -> dict:
         shutil.rmtree(staging, ignore_errors=True)
         raise
     _remove_unreferenced(version_dir, {folder})
+    # The perception files belonged to the frames just replaced (their detections are gone).
+    shutil.rmtree(version_dir / PERCEPTION_DIR, ignore_errors=True)
     return summary
 
 

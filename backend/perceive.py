@@ -42,6 +42,8 @@ from perception.overlay import draw_overlay
 from perception.pipeline import PerceptionConfig
 
 MODULES = ("floor", "vp", "gap", "dispersion", "depth", "fused")
+#: The version's folder of this stage's files (and its cache).
+PERCEPTION_DIR = "perception"
 
 
 @dataclass(frozen=True)
@@ -165,7 +167,7 @@ def run(ctx: StageContext) -> dict:
     if not rows:
         raise MapreviewError(f"{ctx.site}/{ctx.version} has no frames; ingest a drive first")
     metric = rec is not None and json.loads(rec[0]).get("scale_source") not in (None, "none")
-    out_root = ctx.version_dir / "perception"
+    out_root = ctx.version_dir / PERCEPTION_DIR
     out_dir = out_root / f"cache-{_key(cfg)}"
     out_dir.mkdir(parents=True, exist_ok=True)
     jobs = []

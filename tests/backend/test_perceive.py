@@ -52,6 +52,10 @@ def test_perceive_stage_stores_every_module_and_resumes(small_drive, tmp_path, c
     assert (version_dir / fused[0][2]).exists() and not cache.exists()
     assert main(["--workspace", str(ws), "process", "s", "v1"]) == 0
     assert "perceive: already done" in capsys.readouterr().out
+    # New frames: the old detections and their files go with the old frames.
+    assert main(["--workspace", str(ws), "ingest", "s", "v1", str(src), "--fps", "0", "--blur-ratio", "0",
+                 "--max-frames", "6", "--force"]) == 0
+    assert _detections(ws) == [] and not (version_dir / "perception").exists()
 
 
 def test_horizon_of_a_level_and_a_pitched_camera():
