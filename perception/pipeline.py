@@ -1,15 +1,15 @@
 """One image in, the paper's floor, vanishing points and obstacle verdicts out (section 3).
 
-Everything is computed at two working sizes: straight edges at ``edge_width`` pixels across
-(vanishing points need the detail); segments, floor, depth, obstacles and the multi-scale
-pyramid's degraded images at ``analysis_width``. Every pixel coordinate and mask in
+Everything is computed at two working sizes: straight edges (also those of the multi-scale
+pyramid's degraded images) at ``edge_width`` pixels across, as vanishing points need the detail;
+segments, floor, depth and obstacles at ``analysis_width``. Every pixel coordinate and mask in
 :class:`Perception` is in the analysis frame; ``scale`` converts to the input image's pixels.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -51,6 +51,8 @@ class PerceptionConfig:
     #: A VP whose ray is more than this far off the optical axis (horizontally) is never the
     #: forward one (a lateral VP); with none left the forward VP is (image centre, horizon).
     max_forward_deg: float = 80.0
+    #: RANSAC hypotheses per VP of the multi-scale pyramid's degraded images.
+    pyramid_hypotheses: int = 200
     min_floor_for_depth_vp: float = 0.02
 
 
@@ -154,12 +156,13 @@ class Perceiver:
         if fused is None:
             fused = np.array([w / 2.0, horizon])
         lap("fusion_vp")
-        # The pyramid's scales degrade the analysis-size image (4x cheaper than the edge size).
+        # The pyramid degrades the edge-size image (at the analysis size, 0.2x leaves 64 px
+        # across and its VPs are noise); fewer RANSAC hypotheses keep it affordable.
         pyramid = [fused]
-        grey_small = cv2.cvtColor(small, cv2.COLOR_RGB2GRAY)
+        light = replace(cfg.edge_vp, hypotheses=cfg.pyramid_hypotheses)
         for s in PYRAMID_SCALES[1:]:
-            e = edge_vp(degrade(grey_small, s), focal, cfg.edge_vp)
-            ahead = [(p, s) for p, s in _scaled_vps(e, 1.0) if abs(p[0] - w / 2) <= reach]
+            e = edge_vp(degrade(grey, s), focal / to_small if focal else None, light)
+            ahead = [(p, s) for p, s in _scaled_vps(e, to_small) if abs(p[0] - w / 2) <= reach]
             _, _, p, _ = self._fuse(ahead, degrade(depth_for_vp, s), row, (h, w))
             pyramid.append(p if p is not None else fused)
         pyramid_vps = np.stack(pyramid)
