@@ -70,6 +70,33 @@ def horizon_row(cam_from_world: np.ndarray, fy: float, cy: float) -> float | Non
     return float(fy * c[1] / c[2] + cy) if c[2] > 1e-6 else None
 
 
+def _drive_geometry(idx: int, poses: dict[int, np.ndarray], model: str, params: list[float], seen: dict,
+                    metric: bool, image_of: dict[int, Path]) -> dict:
+    """What the drive knows of frame ``idx`` (registered): the perception hint (horizon, focal
+    length, camera height, the SfM points it saw) and the neighbour frame for floor evidence."""
+    # COLMAP's parameter order: fx, fy, cx, cy for the two-focal models, else f, cx, cy, ...
+    two = model in ("PINHOLE", "OPENCV", "FULL_OPENCV", "OPENCV_FISHEYE")
+    fx, fy = (params[0], params[1]) if two else (params[0], params[0])
+    cx, cy = (params[2], params[3]) if two else (params[1], params[2])
+    T = poses[idx]
+    hint: dict = {"horizon_v": horizon_row(T, fy, cy), "focal_px": float(fy)}
+    centre_z = float(-(T[:, :3].T @ T[:, 3])[2])  # the camera's height above the floor (z = 0)
+    if metric and centre_z > 0.02:
+        hint["camera_height_m"] = centre_z
+    sel = seen["frame_idx"] == idx
+    if sel.any() and centre_z > 0:
+        # The points this frame saw: pixel, depth and height above the floor, in camera heights.
+        world = np.c_[seen["x"][sel], seen["y"][sel], seen["z"][sel]]
+        depth = (world @ T[2, :3] + T[2, 3]) / centre_z
+        hint["points"] = np.c_[seen["u"][sel], seen["v"][sel], depth, world[:, 2] / centre_z]
+    out: dict = {"hint": hint}
+    nb = _floor_neighbour(idx, poses, centre_z)
+    if nb is not None:
+        out.update(K=[[fx, 0, cx], [0, fy, cy], [0, 0, 1]], pose=T.tolist(),
+                   neighbour={"path": str(image_of[nb]), "pose": poses[nb].tolist()})
+    return out
+
+
 def _floor_neighbour(idx: int, poses: dict[int, np.ndarray], height: float) -> int | None:
     """The posed frame to check frame ``idx``'s floor against: the previous one (it saw the
     floor this one sees, from farther back), else the next, whose camera moved between 0.1 and
@@ -170,33 +197,13 @@ def run(ctx: StageContext) -> dict:
     out_root = ctx.version_dir / PERCEPTION_DIR
     out_dir = out_root / f"cache-{_key(cfg)}"
     out_dir.mkdir(parents=True, exist_ok=True)
-    jobs = []
     poses = {idx: np.asarray(pose, float).reshape(3, 4) for idx, _, reg, pose, _, _ in rows if reg and pose}
-    image_of = {idx: image_path for idx, image_path, *_ in rows}
+    image_of = {idx: ctx.version_dir / image_path for idx, image_path, *_ in rows}
+    jobs = []
     for idx, image_path, registered, pose, model, params in rows:
-        hint: dict = {}
-        job: dict = {"idx": idx, "path": str(ctx.version_dir / image_path), "out_dir": str(out_dir), "hint": hint}
+        job = {"idx": idx, "path": str(ctx.version_dir / image_path), "out_dir": str(out_dir), "hint": {}}
         if cfg.use_poses and registered and pose is not None and params:
-            # COLMAP's parameter order: fx, fy, cx, cy for the two-focal models, else f, cx, cy, ...
-            two = model in ("PINHOLE", "OPENCV", "FULL_OPENCV", "OPENCV_FISHEYE")
-            fy, cy = (params[1], params[3]) if two else (params[0], params[2])
-            T = np.asarray(pose, float).reshape(3, 4)
-            hint.update(horizon_v=horizon_row(T, fy, cy), focal_px=float(fy))
-            centre_z = float(-(T[:, :3].T @ T[:, 3])[2])
-            if metric and centre_z > 0.02:
-                hint["camera_height_m"] = centre_z
-            sel = seen["frame_idx"] == idx
-            if sel.any() and centre_z > 0:
-                # The points this frame saw: pixel, depth and height above the floor, in camera heights.
-                world = np.c_[seen["x"][sel], seen["y"][sel], seen["z"][sel]]
-                depth = (world @ T[2, :3] + T[2, 3]) / centre_z
-                hint["points"] = np.c_[seen["u"][sel], seen["v"][sel], depth, world[:, 2] / centre_z]
-            nb = _floor_neighbour(idx, poses, centre_z)
-            if nb is not None:
-                fx = params[0]
-                cx = params[2] if two else params[1]
-                job.update(K=[[fx, 0, cx], [0, fy, cy], [0, 0, 1]], pose=T.tolist(),
-                           neighbour={"path": str(ctx.version_dir / image_of[nb]), "pose": poses[nb].tolist()})
+            job.update(_drive_geometry(idx, poses, model, params, seen, metric, image_of))
         jobs.append(job)
     results: dict[int, dict] = {}
     bar = ctx.progress(len(jobs), "perceive")
@@ -227,8 +234,8 @@ def run(ctx: StageContext) -> dict:
                 values.append((vid, i, "fused", run_id, None, None, json.dumps({"error": r["error"]}), None))
                 continue
             for module, (verdict, feature, extra) in r["modules"].items():
-                artifact = {"floor": f"perception/{files}/frame-{i}.labels.png",
-                            "fused": f"perception/{files}/frame-{i}.overlay.jpg"}.get(module)
+                artifact = {"floor": f"{PERCEPTION_DIR}/{files}/frame-{i}.labels.png",
+                            "fused": f"{PERCEPTION_DIR}/{files}/frame-{i}.overlay.jpg"}.get(module)
                 extra = extra | ({"timings": r["timings"], "analysis_shape": r["analysis_shape"], "scale": r["scale"]}
                                  if module == "fused" else {})
                 values.append((vid, i, module, run_id, verdict, feature, json.dumps(extra), artifact))
