@@ -23,31 +23,21 @@ import cv2
 import numpy as np
 
 from backend.errors import MapreviewError
-from backend.perception_pool import perception_map, perceiver
+from backend.perception_pool import perceiver, perception_map
 from perception.depth import SceneHint
 from perception.floor import floor_diagnostics
 from perception.image import PerceptionError
 from perception.obstacles import fuse
 from perception.pipeline import PerceptionConfig
-
-IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
-
-
-def read_rgb(path: Path) -> np.ndarray:
-    """An image file as (H, W, 3) uint8 RGB; MapreviewError naming the file if it cannot be read."""
-    data = np.fromfile(path, np.uint8) if path.is_file() else None
-    img = cv2.imdecode(data, cv2.IMREAD_COLOR) if data is not None and data.size else None
-    if img is None:
-        raise MapreviewError(f"{path}: not a readable image")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+from reconstruction.frames import IMAGE_SUFFIXES, FrameSourceError, decode_image
 
 
 def _perceive_one(job: tuple[Path, float | None]):
     path, focal = job
-    rgb = read_rgb(path)
     try:
+        rgb = cv2.cvtColor(decode_image(path), cv2.COLOR_BGR2RGB)
         return path, rgb.shape[:2], perceiver()(rgb, SceneHint(focal_px=focal), what=str(path))
-    except PerceptionError as exc:
+    except (FrameSourceError, PerceptionError) as exc:
         raise MapreviewError(str(exc)) from None
 
 

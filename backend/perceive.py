@@ -33,13 +33,14 @@ import duckdb
 import numpy as np
 
 from backend.errors import MapreviewError
-from backend.perception_pool import perception_map, perceiver
+from backend.perception_pool import perceiver, perception_map
 from backend.stage import Stage, StageContext, config_dict
 from perception.depth import SceneHint
-from reconstruction.floor_homography import floor_evidence, floor_homography
 from perception.image import PerceptionError
 from perception.overlay import draw_overlay
 from perception.pipeline import PerceptionConfig
+from reconstruction.floor_homography import floor_evidence, floor_homography
+from reconstruction.frames import FrameSourceError, decode_image
 
 MODULES = ("floor", "vp", "gap", "dispersion", "depth", "fused")
 #: The version's folder of this stage's files (and its cache).
@@ -131,14 +132,15 @@ def _perceive_frame(job: dict) -> dict:
     cached = out_dir / f"frame-{idx}.json"
     if cached.exists():
         return json.loads(cached.read_text())
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        result = {"idx": idx, "error": f"{path}: not a readable image"}
+    try:
+        img = decode_image(path)
+    except FrameSourceError as exc:
+        result = {"idx": idx, "error": str(exc)}
     else:
         rgb = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
         hint = SceneHint(**job["hint"])
         nb = job.get("neighbour")
-        other = cv2.imread(nb["path"], cv2.IMREAD_GRAYSCALE) if nb else None
+        other = cv2.imread(nb["path"], cv2.IMREAD_GRAYSCALE) if nb else None  # evidence only: may fail
         if other is not None and other.shape == img.shape[:2]:
             K = np.asarray(job["K"], float)
             H = floor_homography(K, np.asarray(job["pose"], float), K, np.asarray(nb["pose"], float))

@@ -127,3 +127,8 @@ def test_eval_floor_and_vp_on_synthetic_datasets(tmp_path, capsys):
     assert main(["eval", "obstacles", str(tmp_path / "bad")]) == 2
     err = capsys.readouterr().err
     assert "labels.csv:2: obstacle must be 0 or 1" in err and "Traceback" not in err
+    (tmp_path / "bad" / "labels.csv").write_text("image,obstacle\nx.png,1\n")
+    (tmp_path / "bad" / "x.png").write_bytes(b"not a png")
+    assert main(["eval", "obstacles", str(tmp_path / "bad")]) == 2
+    err = capsys.readouterr().err
+    assert "x.png: cannot decode image" in err and "Traceback" not in err
