@@ -14,6 +14,8 @@ from typing import Protocol
 import cv2
 import numpy as np
 
+from perception.image import resize_to_width
+
 
 @dataclass
 class Segments:
@@ -108,8 +110,7 @@ class FelzenszwalbSegmenter:
         from skimage.segmentation import felzenszwalb
 
         h, w = rgb.shape[:2]
-        small = cv2.resize(rgb, (self.width, max(8, round(h * self.width / w))), interpolation=cv2.INTER_AREA) \
-            if w != self.width else rgb
+        small = resize_to_width(rgb, self.width)
         labels = felzenszwalb(small, scale=self.scale, sigma=self.sigma, min_size=self.min_size).astype(np.int32)
         if labels.shape != (h, w):
             labels = cv2.resize(labels, (w, h), interpolation=cv2.INTER_NEAREST)
