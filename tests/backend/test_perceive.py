@@ -8,6 +8,7 @@ import shutil
 
 import cv2
 import numpy as np
+import pytest
 
 from backend.cli import main
 from backend.perceive import PerceiveConfig, _key, horizon_row
@@ -46,7 +47,12 @@ def test_perceive_stage_stores_every_module_and_resumes(small_drive, tmp_path, c
     vp = {i: json.loads(values) for i, m, _, _, values, _ in rows if m == "vp"}
     assert fused[0][1]["modules"] == [fused[0][1]["modules"][0], fused[0][1]["modules"][1], fused[0][1]["modules"][2]]
     assert vp[0]["horizon_source"] == "hint"  # from the pose: the world is Z up
-    assert abs(vp[0]["horizon_v"] - 103) < 4  # 4 degrees down at f = 125 px (320 px wide): 120 - 17
+    # The horizon of frame 0's stored pose (the pose's own accuracy is tests/backend/test_demo.py's).
+    store = Workspace(ws).store()
+    with store.reader() as con:
+        pose, params = con.execute("SELECT cam_from_world, camera_params FROM frames WHERE idx = 0").fetchone()
+    expected = horizon_row(np.asarray(pose).reshape(3, 4), params[1], params[3])  # PINHOLE fx, fy, cx, cy
+    assert vp[0]["horizon_v"] == pytest.approx(expected / fused[0][1]["scale"])
     labels = cv2.imread(str(version_dir / next(a for i, m, *_, a in rows if m == "floor" and i == 0)), -1)
     assert labels.shape == (240, 320) and set(np.unique(labels)) <= {0, 1, 4}
     assert (version_dir / fused[0][2]).exists() and not cache.exists()
