@@ -124,7 +124,7 @@ def depth_module(masks: np.ndarray, floor_id: int, depth: np.ndarray, horizon_v:
         verdict, obstacles in the path (nearest first), number of candidates, median depth.
     """
     if points is not None and len(points) >= cfg.points_needed:
-        return _points_verdict(masks, floor_id, points, horizon_v, cfg)
+        return _points_verdict(masks, floor_id, points, cfg)
     h, w = masks.shape
     n = int(masks.max()) + 1
     ids = masks.ravel()
@@ -166,7 +166,7 @@ def depth_module(masks: np.ndarray, floor_id: int, depth: np.ndarray, horizon_v:
     return bool(found), found, len(candidates), threshold
 
 
-def _points_verdict(masks: np.ndarray, floor_id: int, points: np.ndarray, horizon_v: float, cfg: ObstacleConfig
+def _points_verdict(masks: np.ndarray, floor_id: int, points: np.ndarray, cfg: ObstacleConfig
                     ) -> tuple[bool, list[dict], int, float | None]:
     """The depth module from 3D points: elevated points in the path within the lookahead. The
     segments they fall on (the floor's excepted) are the obstacle masks, nearest first."""

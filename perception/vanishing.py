@@ -27,9 +27,6 @@ class EdgeVpConfig:
     #: Segments within this angle of the image vertical vote only for the vertical VP (the
     #: camera is roughly upright), which is never the forward one.
     vertical_deg: float = 12.0
-    #: Segments within this angle of the image horizontal are not used either: they converge
-    #: only far to the side (a lateral VP), never at the forward one.
-    horizontal_deg: float = 0.0
     #: A second horizontal VP is a candidate for "forward" when its support is at least this
     #: share of the best one's.
     second_support: float = 0.5
@@ -87,8 +84,7 @@ def edge_vp(grey: np.ndarray, focal_px: float | None = None, cfg: EdgeVpConfig =
     lines /= np.linalg.norm(lines[:, :2], axis=1, keepdims=True)
     mid = (p1 + p2) / 2
     rng = np.random.default_rng(cfg.seed)
-    horizontal = np.abs(direction[:, 1]) < np.sin(np.radians(cfg.horizontal_deg))
-    available = ~vertical & ~horizontal
+    available = ~vertical
     found: list[tuple[np.ndarray, float, np.ndarray]] = []
     for _ in range(cfg.max_vps):
         vp = _ransac_vp(lines, direction, mid, length, available, cfg, rng)
