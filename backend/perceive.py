@@ -42,7 +42,6 @@ from perception.pipeline import PerceptionConfig
 from reconstruction.floor_homography import floor_evidence, floor_homography
 from reconstruction.frames import FrameSourceError, decode_image
 
-MODULES = ("floor", "vp", "gap", "dispersion", "depth", "fused")
 #: The version's folder of this stage's files (and its cache).
 PERCEPTION_DIR = "perception"
 
@@ -74,7 +73,11 @@ def horizon_row(cam_from_world: np.ndarray, fy: float, cy: float) -> float | Non
 def _drive_geometry(idx: int, poses: dict[int, np.ndarray], model: str, params: list[float], seen: dict,
                     metric: bool, image_of: dict[int, Path]) -> dict:
     """What the drive knows of frame ``idx`` (registered): the perception hint (horizon, focal
-    length, camera height, the SfM points it saw) and the neighbour frame for floor evidence."""
+    length, camera height, the SfM points it saw) and the neighbour frame for floor evidence.
+
+    Args:
+        seen: every observation of the version (columns frame_idx, u, v, x, y, z), ordered by frame.
+    """
     # COLMAP's parameter order: fx, fy, cx, cy for the two-focal models, else f, cx, cy, ...
     two = model in ("PINHOLE", "OPENCV", "FULL_OPENCV", "OPENCV_FISHEYE")
     fx, fy = (params[0], params[1]) if two else (params[0], params[0])
@@ -84,8 +87,9 @@ def _drive_geometry(idx: int, poses: dict[int, np.ndarray], model: str, params: 
     centre_z = float(-(T[:, :3].T @ T[:, 3])[2])  # the camera's height above the floor (z = 0)
     if metric and centre_z > 0.02:
         hint["camera_height_m"] = centre_z
-    sel = seen["frame_idx"] == idx
-    if sel.any() and centre_z > 0:
+    # ``seen`` is ordered by frame: this frame's observations are one slice of it.
+    sel = slice(*np.searchsorted(seen["frame_idx"], [idx, idx + 1]))
+    if sel.stop > sel.start and centre_z > 0:
         # The points this frame saw: pixel, depth and height above the floor, in camera heights.
         world = np.c_[seen["x"][sel], seen["y"][sel], seen["z"][sel]]
         depth = (world @ T[2, :3] + T[2, 3]) / centre_z
