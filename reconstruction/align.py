@@ -126,24 +126,35 @@ def find_floor(points: np.ndarray, centers: np.ndarray, up_hint: np.ndarray, cfg
         d = -float(n @ sample[0])
         if np.any(centers @ n + d <= 0):
             continue  # the floor is below every camera
-        inliers = int(np.sum(np.abs(below @ n + d) < threshold))
-        # Prefer more inliers; among equals, the lower plane (a table top is not the floor).
+        residual = np.abs(below @ n + d)
+        if np.sum(residual < threshold) < 20:
+            continue
+        # MSAC score (inliers weighted by how well they fit): plain inlier counts tie between
+        # planes tilted within the band. Among equals, the lower plane (a table top is not
+        # the floor).
+        score = float(np.sum(np.maximum(0.0, 1.0 - (residual / threshold) ** 2)))
         lowness = -float(np.median(centers @ n + d))
-        if best is None or (inliers, -lowness) > (best[0], -best[1]):
-            best = (inliers, lowness, n, d)
-    if best is None or best[0] < 20:
+        if best is None or (score, -lowness) > (best[0], -best[1]):
+            best = (score, lowness, n, d)
+    if best is None:
         return None
     n, d = best[2], best[3]
-    # Refine with a band that shrinks with the camera height: metric scale from a 30 cm mount
-    # needs the floor's offset to a few millimetres, and skirtings or rugs sit within the
-    # RANSAC band.
+    # Refine with a band that shrinks with the camera height, each band refitted until the
+    # plane stops moving: metric scale from a 30 cm mount needs the floor's offset to a few
+    # millimetres, skirtings or rugs sit within the RANSAC band, and a single refit per band
+    # kept a 0.35-degree RANSAC tilt at 0.19 degrees (a 3.6 % scale error on the demo drive).
     for band in (0.1, 0.05, 0.03):
-        height = float(np.median(centers @ n + d))
-        inl = below[np.abs(below @ n + d) < band * height]
-        if len(inl) < 20:
-            break
-        n2, d2 = _fit_plane(inl)
-        n, d = (n2, d2) if n2 @ n > 0 else (-n2, -d2)
+        for _ in range(20):
+            height = float(np.median(centers @ n + d))
+            inl = below[np.abs(below @ n + d) < band * height]
+            if len(inl) < 20:
+                break
+            n2, d2 = _fit_plane(inl)
+            n2, d2 = (n2, d2) if n2 @ n > 0 else (-n2, -d2)
+            moved = float(np.linalg.norm(n2 - n)) > 1e-6 or abs(d2 - d) > 1e-6 * height
+            n, d = n2, d2
+            if not moved:
+                break
     return n, d, int(np.sum(np.abs(below @ n + d) < threshold))
 
 

@@ -62,6 +62,25 @@ def test_align_recovers_up_scale_and_floor(pitch, turn):
     assert a.scale_uncertainty is not None and a.scale_uncertainty < 0.01
 
 
+
+@pytest.mark.parametrize("seed", range(3))
+def test_floor_offset_to_millimetres_on_a_noisy_long_drive(seed):
+    """Metric scale from a 30 cm mount needs the floor to a few millimetres over the whole drive:
+    SfM floor points scatter by millimetres, and points just above the floor (object feet,
+    skirtings) skew them upwards. On the demo drive a single refit per band once kept a
+    0.19-degree tilt (3.6 % scale error); the plane refitted to convergence must not."""
+    rng = np.random.default_rng(seed)
+    cams, _ = _scene(4.0, True, n=48)
+    floor = np.c_[rng.uniform(-1, 14, (800, 2)), rng.normal(0, 0.004, 800)]  # 14 m, 4 mm noise
+    feet = np.c_[rng.uniform(-1, 14, (600, 2)), rng.uniform(0.0, 0.05, 600)]
+    clutter = np.c_[rng.uniform(-1, 14, (600, 2)), rng.uniform(0.05, 1.0, 600)]
+    s, R, t = _random_similarity(rng)
+    cams_sfm, points_sfm = _to_sfm(cams, np.vstack([floor, feet, clutter]), s, R, t)
+    a = align(cams_sfm, points_sfm, cfg=AlignConfig(camera_height_m=0.3))
+    heights = camera_centers(transform_cameras(cams_sfm, a.world_from_sfm))[:, 2] / (a.scale * s)
+    assert a.scale * s == pytest.approx(1.0, rel=0.005)  # one RANSAC refit per band: 12-15 %
+    assert np.ptp(heights) < 0.002  # no tilt: under 0.01 degrees over 14 m
+
 def test_camera_up_ignores_pitch():
     cams, _ = _scene(30.0, True)
     assert np.degrees(np.arccos(camera_up(cams) @ [0, 0, 1])) < 1.0
