@@ -1,0 +1,339 @@
+"""Dense metric depth for posed frames: plane-sweep stereo between neighbours (the weight-free
+default), or a depth model's output scaled to the frame's SfM points.
+
+Every depth map here is (H, W) float32 **metres along the optical axis** (OpenCV camera z),
+NaN where unknown; confidences are (H, W) float32 in 0..1 (0 where depth is NaN). Poses are
+``cam_from_world`` (3, 4) in the aligned world frame (metres); intrinsics K (3, 3) are for the
+depth map's own resolution (:func:`scale_intrinsics`).
+
+**Plane sweep** (Collins 1996; Gallup et al. 2007 for the forward-moving case rectified stereo
+cannot handle): fronto-parallel planes of the reference camera, uniform in inverse depth over
+the range of the SfM points it saw; each neighbour image is warped onto the reference through
+each plane's homography, matched by zero-mean normalised cross-correlation (ZNCC) over a
+window, and the best ``best_of`` neighbours' scores are averaged (a pixel occluded in one
+neighbour is seen by another). Winner-takes-all over the planes with a parabolic sub-plane fit.
+A pixel keeps its depth when its best score is high and clearly above its score at distant
+depths, and (:func:`consistency`) when neighbours' depth maps agree with it geometrically.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+
+@dataclass(frozen=True)
+class StereoConfig:
+    """Plane-sweep settings. Pixels at the depth map's width ``width``."""
+
+    width: int = 320  #: depth map width (pixels); the images are resized to it
+    neighbours: int = 4  #: neighbour frames per reference frame (nearest in drive order)
+    #: Smallest and largest baseline to a neighbour, as fractions of the median scene depth.
+    min_baseline: float = 0.04
+    max_baseline: float = 0.6
+    max_view_angle_deg: float = 35.0  #: neighbours look within this angle of the reference
+    planes: int = 96
+    window: int = 7  #: ZNCC window side (pixels)
+    best_of: int = 2  #: average the best this many neighbours' scores per plane
+    min_score: float = 0.5  #: smallest ZNCC of the winning plane
+    #: The winning score must beat the median score over all planes by this much (a flat cost
+    #: curve, as near the epipole of a forward motion or on blank walls, says nothing).
+    min_margin: float = 0.25
+    min_texture: float = 2.0  #: smallest grey-level standard deviation in the window
+    #: Geometric consistency: a neighbour agrees when its depth at the projected pixel is within
+    #: this relative difference; a pixel needs ``min_agree`` agreeing neighbours.
+    agree_rel: float = 0.02
+    min_agree: int = 1
+    #: Depth range: SfM point depths' 2nd..98th percentiles widened by these factors.
+    near_factor: float = 0.6
+    far_factor: float = 1.6
+    #: Planes parallel to the floor: this many, within +-floor_span camera heights of it.
+    floor_planes: int = 9
+    floor_span: float = 0.1
+    #: Hole filling by segment planes (:func:`fill_planar`); False keeps stereo's holes.
+    fill: bool = True
+    segment_scale: float = 200.0
+    segment_min_size: int = 60
+    plane_iterations: int = 60
+    plane_tol: float = 0.02  #: relative depth
+    plane_inliers: int = 30
+    plane_share: float = 0.8  #: least share of a segment's depths on its plane
+    plane_min_valid: float = 0.15  #: least share of a segment's pixels with depth
+    fill_max_factor: float = 1.5  #: filled depth at most this times the segment's farthest depth
+    fill_confidence: float = 0.5
+
+
+def scale_intrinsics(K: np.ndarray, sx: float, sy: float | None = None) -> np.ndarray:
+    """K for an image resized by ``sx`` (and ``sy``) with pixel centres kept at +0.5."""
+    sy = sx if sy is None else sy
+    S = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1.0]])
+    return S @ K
+
+
+def camera_center(cam_from_world: np.ndarray) -> np.ndarray:
+    """(3,) camera centre in the world frame from a (3, 4) cam_from_world."""
+    return -cam_from_world[:, :3].T @ cam_from_world[:, 3]
+
+
+def select_neighbours(idx: int, poses: dict[int, np.ndarray], scene_depth: float, cfg: StereoConfig) -> list[int]:
+    """Up to ``cfg.neighbours`` posed frames to match frame ``idx`` against: the nearest in
+    drive order whose baseline and viewing angle suit stereo, alternating before / after."""
+    ref = poses[idx]
+    c0, z0 = camera_center(ref), ref[2, :3]
+    cos_max = np.cos(np.radians(cfg.max_view_angle_deg))
+    out: list[int] = []
+    order = sorted(poses, key=lambda j: (abs(j - idx), j))
+    for j in order:
+        if j == idx:
+            continue
+        if abs(j - idx) > 6 * cfg.neighbours:
+            break
+        base = float(np.linalg.norm(camera_center(poses[j]) - c0)) / scene_depth
+        if cfg.min_baseline <= base <= cfg.max_baseline and float(poses[j][2, :3] @ z0) >= cos_max:
+            out.append(j)
+            if len(out) == cfg.neighbours:
+                break
+    return out
+
+
+def depth_range(points_depth: np.ndarray, cfg: StereoConfig) -> tuple[float, float] | None:
+    """(near, far) metres for the sweep from the depths of the SfM points a frame saw."""
+    z = points_depth[np.isfinite(points_depth) & (points_depth > 0)]
+    if len(z) < 10:
+        return None
+    lo, hi = np.percentile(z, [2, 98])
+    return float(lo * cfg.near_factor), float(hi * cfg.far_factor)
+
+
+def _box(img: np.ndarray, k: int) -> np.ndarray:
+    return cv2.boxFilter(img, cv2.CV_32F, (k, k), borderType=cv2.BORDER_REFLECT)
+
+
+def _sweep(ref: np.ndarray, mu_r: np.ndarray, var_r: np.ndarray, K: np.ndarray, others: list[np.ndarray],
+           rel: list[tuple[np.ndarray, np.ndarray]], normal: np.ndarray, offsets: np.ndarray,
+           cfg: StereoConfig) -> np.ndarray:
+    """(P, H, W) aggregated ZNCC of the planes ``normal . X = offsets[p]`` (reference camera
+    coordinates); NaN where fewer than ``best_of`` neighbours see the pixel on the plane."""
+    h, w = ref.shape
+    k = cfg.window
+    K_inv = np.linalg.inv(K)
+    need = min(cfg.best_of, len(others))
+    cost = np.empty((len(offsets), h, w), np.float32)
+    for p, d in enumerate(offsets):
+        scores = np.empty((len(others), h, w), np.float32)
+        for o, (img, (R, t)) in enumerate(zip(others, rel)):
+            # A point X on the plane n.X = d maps to R X + t = (R + t n^T / d) X in the other camera.
+            H = K @ (R + np.outer(t, normal) / d) @ K_inv
+            warped = cv2.warpPerspective(img, H, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                         borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
+            # Off the other image: NaN. (Not NaN pixels in the box filters: their running sums
+            # would carry a NaN along the whole row.)
+            seen = _box((warped >= 0).astype(np.float32), k) > 0.999
+            mu_w = _box(warped, k)
+            var_w = _box(warped * warped, k) - mu_w * mu_w
+            cov = _box(ref * warped, k) - mu_r * mu_w
+            scores[o] = np.where(seen, cov / np.sqrt(np.maximum(var_r * var_w, 1e-6)), np.nan)
+        # The best ``need`` neighbours that see the pixel (NaN sorts last: negate, then sort).
+        top = -np.sort(-scores, axis=0)[:need] if len(others) > need else scores
+        cost[p] = top.mean(axis=0)
+    return cost
+
+
+def _winner(cost: np.ndarray, params: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per pixel: winning score, its parameter refined by a parabola through the neighbouring
+    planes' scores, and whether the winner is interior (a winner at the range's end is a
+    truncated peak)."""
+    filled = np.where(np.isfinite(cost), cost, -2.0)
+    win = np.argmax(filled, axis=0)
+    rows, cols = np.indices(win.shape)
+    best = filled[win, rows, cols]
+    n = len(params)
+    lo, hi = np.clip(win - 1, 0, n - 1), np.clip(win + 1, 0, n - 1)
+    c_lo, c_hi = filled[lo, rows, cols], filled[hi, rows, cols]
+    denom = c_lo - 2 * best + c_hi
+    offset = np.where(denom < 0, 0.5 * (c_lo - c_hi) / np.where(denom < 0, denom, -1.0), 0.0)
+    step = (params[1] - params[0]) if n > 1 else 0.0
+    value = params[win] + np.clip(offset, -0.5, 0.5) * step
+    return best, value, (win > 0) & (win < n - 1)
+
+
+def plane_sweep(ref: np.ndarray, K: np.ndarray, ref_pose: np.ndarray, others: list[np.ndarray],
+                other_poses: list[np.ndarray], near: float, far: float, cfg: StereoConfig
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Depth of the reference image by sweeping planes through its neighbours: fronto-parallel
+    planes (uniform in inverse depth from ``near`` to ``far``), and planes parallel to the
+    floor (z = 0 of the world) close to it: a floor seen at a grazing angle from a low camera
+    is warped wrongly by every fronto-parallel plane (Gallup et al. 2007's sweeping directions).
+
+    Args:
+        ref: (H, W) float32 grey reference image; ``others`` the neighbours', same size and K.
+        ref_pose, other_poses: (3, 4) cam_from_world, world Z up with the floor at z = 0.
+        near, far: depth range in metres.
+    Returns:
+        depth (H, W) float32 metres, NaN where no plane won clearly; score (H, W) float32, the
+        winning aggregated ZNCC (0 where depth is NaN).
+    """
+    h, w = ref.shape
+    mu_r = _box(ref, cfg.window)
+    var_r = np.maximum(_box(ref * ref, cfg.window) - mu_r * mu_r, 0)
+    R_r, t_r = ref_pose[:, :3], ref_pose[:, 3]
+    rel = []
+    for P in other_poses:
+        R = P[:, :3] @ R_r.T  # other_from_ref
+        rel.append((R, P[:, 3] - R @ t_r))
+    v, u = np.indices((h, w), dtype=np.float64)
+    rays = np.einsum("ij,jhw->ihw", np.linalg.inv(K), np.stack([u + 0.5, v + 0.5, np.ones_like(u)]))
+
+    inv = np.linspace(1.0 / near, 1.0 / far, cfg.planes)  # fronto-parallel: n = z axis, d = depth
+    fronto = _sweep(ref, mu_r, var_r, K, others, rel, np.array([0.0, 0.0, 1.0]), 1.0 / inv, cfg)
+    best, q, interior = _winner(fronto, inv)
+    depth = 1.0 / q
+    median = np.nanmedian(np.where(np.isfinite(fronto), fronto, np.nan), axis=0)
+
+    up_cam = R_r[:, 2]  # world z in the reference camera's axes
+    height = float(-(R_r.T @ t_r)[2])  # camera height above the floor
+    if height > 0 and cfg.floor_planes > 1:
+        span = cfg.floor_span * height
+        heights = np.linspace(-span, span, cfg.floor_planes)
+        normal = -up_cam  # n.X = height - h for the plane z = h below the camera
+        floor = _sweep(ref, mu_r, var_r, K, others, rel, normal, height - heights, cfg)
+        f_best, f_h, f_interior = _winner(floor, heights)
+        along = np.einsum("i,ihw->hw", normal, rays)  # n . ray; > 0 below the horizon
+        with np.errstate(divide="ignore", invalid="ignore"):
+            f_depth = (height - f_h) / along  # rays have z = 1: depth along the optical axis
+        take = (f_best > best) & f_interior & (along > 1e-3) & (f_depth > 0)
+        best = np.where(take, f_best, best)
+        depth = np.where(take, f_depth, depth)
+        interior = interior | take
+    ok = ((var_r >= cfg.min_texture ** 2) & (best >= cfg.min_score) & (best - median >= cfg.min_margin)
+          & interior & np.isfinite(depth))
+    return (np.where(ok, depth, np.nan).astype(np.float32), np.where(ok, best, 0.0).astype(np.float32))
+
+
+def consistency(depth: np.ndarray, K: np.ndarray, pose: np.ndarray, other_depths: list[np.ndarray],
+                other_poses: list[np.ndarray], rel_tol: float) -> np.ndarray:
+    """(H, W) int: how many neighbours' depth maps agree with ``depth`` at each pixel: the pixel's
+    3D point, projected into the neighbour, lands on a depth within ``rel_tol`` of its own."""
+    h, w = depth.shape
+    v, u = np.indices((h, w), dtype=np.float32)
+    ok = np.isfinite(depth)
+    rays = np.linalg.inv(K) @ np.stack([u[ok] + 0.5, v[ok] + 0.5, np.ones(ok.sum(), np.float32)])
+    cam = rays * depth[ok]
+    world = pose[:, :3].T @ (cam - pose[:, 3:4])
+    agree = np.zeros(ok.sum(), np.int32)
+    for D, P in zip(other_depths, other_poses):
+        x = P[:, :3] @ world + P[:, 3:4]
+        z = x[2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uu = np.floor(K[0, 0] * x[0] / z + K[0, 2]).astype(np.int64)
+            vv = np.floor(K[1, 1] * x[1] / z + K[1, 2]).astype(np.int64)
+        inside = (z > 0) & (uu >= 0) & (uu < w) & (vv >= 0) & (vv < h)
+        d = np.full(z.shape, np.nan, np.float32)
+        d[inside] = D[vv[inside], uu[inside]]
+        with np.errstate(invalid="ignore"):
+            agree += (np.abs(d - z) <= rel_tol * z).astype(np.int32)
+    out = np.zeros((h, w), np.int32)
+    out[ok] = agree
+    return out
+
+
+def fit_to_points(prediction: np.ndarray, uv: np.ndarray, z: np.ndarray, inverse: bool,
+                  min_points: int = 20) -> np.ndarray | None:
+    """Metric depth from a model's relative output, fitted to the SfM points of the frame.
+
+    Args:
+        prediction: (H, W) the model's output: relative inverse depth (``inverse``, Depth
+            Anything's disparity-like output: metric inverse depth = a * pred + b) or relative
+            depth (metric depth = a * pred).
+        uv: (N, 2) pixels of the frame's SfM points at the prediction's resolution.
+        z: (N,) their metric depths.
+    Returns:
+        (H, W) float32 metres, NaN where the fit gives no positive depth; None when too few
+        points fall inside the image or the robust fit fails.
+    """
+    from sklearn.linear_model import HuberRegressor, RANSACRegressor
+
+    h, w = prediction.shape
+    iu, iv = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
+    inside = (iu >= 0) & (iu < w) & (iv >= 0) & (iv < h) & np.isfinite(z) & (z > 0)
+    if inside.sum() < min_points:
+        return None
+    x = prediction[iv[inside], iu[inside]].astype(np.float64)
+    y = 1.0 / z[inside] if inverse else z[inside]
+    ransac = RANSACRegressor(HuberRegressor(fit_intercept=inverse), min_samples=max(5, min_points // 4),
+                             residual_threshold=float(np.median(np.abs(y - np.median(y)))) * 0.5 + 1e-9,
+                             random_state=0)
+    try:
+        ransac.fit(x[:, None], y)
+    except ValueError:
+        return None
+    est = ransac.estimator_
+    a, b = float(est.coef_[0]), float(est.intercept_) if inverse else 0.0
+    out = a * prediction.astype(np.float64) + b
+    with np.errstate(divide="ignore"):
+        depth = 1.0 / out if inverse else out
+    return np.where(np.isfinite(depth) & (depth > 0), depth, np.nan).astype(np.float32)
+
+
+def fill_planar(depth: np.ndarray, confidence: np.ndarray, rgb: np.ndarray, K: np.ndarray, cfg: StereoConfig
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Fill the holes of a stereo depth map with the planes of image segments.
+
+    Indoor surfaces are mostly planar and stereo leaves holes where they are blank or seen head
+    on. The image is over-segmented (Felzenszwalb, scikit-image); a segment whose valid depths
+    fit one 3D plane (RANSAC, inliers within ``plane_tol`` relative depth, at least
+    ``plane_inliers`` of them and ``plane_min_valid`` of its pixels valid) gets that plane's
+    depth in its holes, with the fit's inlier share times ``fill_confidence`` as confidence.
+
+    Args:
+        depth: (H, W) float32 metres, NaN unknown; confidence (H, W) float32 0..1.
+        rgb: (H, W, 3) uint8 of the same size; K its intrinsics.
+    Returns:
+        (depth, confidence) with the holes that could be filled filled.
+    """
+    from skimage.segmentation import felzenszwalb
+
+    h, w = depth.shape
+    seg = felzenszwalb(rgb, scale=cfg.segment_scale, sigma=0.8, min_size=cfg.segment_min_size)
+    v, u = np.indices((h, w), dtype=np.float64)
+    rays = np.stack([(u + 0.5 - K[0, 2]) / K[0, 0], (v + 0.5 - K[1, 2]) / K[1, 1], np.ones((h, w))], axis=-1)
+    out, conf = depth.copy(), confidence.copy()
+    valid = np.isfinite(depth)
+    order = np.argsort(seg.ravel(), kind="stable")
+    bounds = np.searchsorted(seg.ravel()[order], np.arange(seg.max() + 2))
+    rng = np.random.default_rng(0)
+    for s in range(seg.max() + 1):
+        px = order[bounds[s]:bounds[s + 1]]
+        ok = px[valid.ravel()[px]]
+        if len(ok) < cfg.plane_inliers or len(ok) < cfg.plane_min_valid * len(px) or len(ok) == len(px):
+            continue
+        X = rays.reshape(-1, 3)[ok] * depth.ravel()[ok, None]
+        best_n, best_count = None, 0
+        for _ in range(cfg.plane_iterations):
+            a, b, c = X[rng.choice(len(X), 3, replace=False)]
+            n = np.cross(b - a, c - a)
+            norm = np.linalg.norm(n)
+            if norm < 1e-9:
+                continue
+            n /= norm
+            d = n @ a
+            count = int(np.sum(np.abs(X @ n - d) <= cfg.plane_tol * X[:, 2]))
+            if count > best_count:
+                best_n, best_count = (n, d), count
+        if best_n is None or best_count < max(cfg.plane_inliers, cfg.plane_share * len(X)):
+            continue
+        n, d = best_n
+        inl = np.abs(X @ n - d) <= cfg.plane_tol * X[:, 2]
+        c0 = X[inl].mean(axis=0)
+        n = np.linalg.svd(X[inl] - c0, full_matrices=False)[2][2]
+        d = n @ c0
+        holes = px[~valid.ravel()[px]]
+        denom = rays.reshape(-1, 3)[holes] @ n
+        with np.errstate(divide="ignore", invalid="ignore"):
+            z = d / denom  # rays have z = 1: depth along the optical axis
+        good = np.isfinite(z) & (z > 0) & (z <= cfg.fill_max_factor * float(np.max(X[:, 2])))
+        out.ravel()[holes[good]] = z[good]
+        conf.ravel()[holes[good]] = cfg.fill_confidence * best_count / len(X)
+    return out.astype(np.float32), conf.astype(np.float32)

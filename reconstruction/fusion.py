@@ -1,0 +1,208 @@
+"""Posed depth maps to a labelled triangle mesh and point cloud (TSDF fusion, label fusion).
+
+Geometry: open3d's tensor ``VoxelBlockGrid`` (the legacy ``ScalableTSDFVolume`` returns an
+empty volume in open3d 0.20) integrates colour + depth frames; the mesh comes out by marching
+cubes and the point cloud as the zero crossings. All coordinates are world frame, metres, Z up.
+
+**Voxel size from the scene scale**: the median depth of the frames over
+:attr:`FusionConfig.depth_per_voxel` (a 2 m median depth gives 1 cm voxels), clipped to
+``[min_voxel_m, max_voxel_m]``; the truncation distance is ``trunc_voxels`` voxels.
+A pixel of a W-pixel-wide depth map with focal f covers ``depth / f``: at 320 px and a 60°
+field of view, 2 m deep pixels are 7 mm wide, so the voxel roughly matches what the depth
+resolves.
+
+**Labels**: every vertex (or point) is projected into every frame; a frame *saw* it when the
+vertex falls inside the image and the frame's depth there agrees with the vertex's depth
+(within ``visibility_tol`` relative). Each such frame votes for its label at that pixel with its
+confidence; the vertex takes the label with the most weight, its confidence is that label's
+share of the weight, and the frames that saw it are kept as a CSR list (``frame_ptr`` /
+``frame_idx``, what "click a point → the frames that saw it" needs).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+import numpy as np
+
+from perception.labels import Label
+
+#: The labels a fused map keeps; everything else becomes OTHER (a picture is part of its wall).
+MAP_LABELS = (Label.OTHER, Label.FLOOR, Label.WALL, Label.OBSTACLE)
+_TO_MAP = {Label.OTHER: Label.OTHER, Label.FLOOR: Label.FLOOR, Label.WALL: Label.WALL,
+           Label.CEILING: Label.OTHER, Label.OBSTACLE: Label.OBSTACLE, Label.PICTURE: Label.WALL}
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    """TSDF and label-fusion settings. Lengths in metres."""
+
+    voxel_m: float | None = None  #: None: from the scene scale (module docstring)
+    depth_per_voxel: float = 200.0
+    min_voxel_m: float = 0.005
+    max_voxel_m: float = 0.05
+    trunc_voxels: float = 4.0
+    depth_max_m: float = 8.0  #: depths beyond this are not integrated
+    #: A surface needs this much integrated weight (about: frames that saw it) to be extracted.
+    weight_threshold: float = 2.0
+    block_count: int = 40000  #: initial hash-map size (grows as needed)
+    visibility_tol: float = 0.03  #: relative depth agreement for "the frame saw this vertex"
+
+
+@dataclass
+class FusionFrame:
+    """One frame's input to fusion, at the depth map's resolution."""
+
+    idx: int  #: frame index in the version
+    depth: np.ndarray  #: (H, W) float32 metres, NaN or 0 unknown
+    color: np.ndarray  #: (H, W, 3) uint8 RGB
+    K: np.ndarray  #: (3, 3) intrinsics of this resolution
+    cam_from_world: np.ndarray  #: (3, 4)
+    labels: np.ndarray | None = None  #: (H, W) uint8 :class:`Label`, or None
+    confidence: np.ndarray | None = None  #: (H, W) float32 0..1 weight of each pixel's vote
+
+
+@dataclass
+class FusedMap:
+    """A fused, labelled map. Vertex and point arrays share their row order per geometry."""
+
+    voxel_m: float
+    trunc_m: float
+    vertices: np.ndarray  #: (V, 3) float32 world metres
+    faces: np.ndarray  #: (F, 3) int32
+    vertex_colors: np.ndarray  #: (V, 3) uint8
+    vertex_normals: np.ndarray  #: (V, 3) float32
+    points: np.ndarray  #: (P, 3) float32 world metres
+    point_colors: np.ndarray  #: (P, 3) uint8
+    point_normals: np.ndarray  #: (P, 3) float32
+    frames: int  #: frames integrated
+    seconds: dict[str, float]  #: "integrate" (all frames) and "extract"
+
+
+@dataclass
+class LabelFusion:
+    """Fused labels for a set of 3D positions (vertices or points), row-aligned with them."""
+
+    labels: np.ndarray  #: (N,) uint8 :class:`Label` (one of :data:`MAP_LABELS`)
+    confidence: np.ndarray  #: (N,) float32 0..1, the winning label's share of the votes
+    frame_ptr: np.ndarray  #: (N + 1,) int64 CSR offsets into ``frame_idx``
+    frame_idx: np.ndarray  #: (sum,) int32 frames that saw each position
+
+    def frames_of(self, i: int) -> np.ndarray:
+        """Frame indices that saw position ``i``."""
+        return self.frame_idx[self.frame_ptr[i]:self.frame_ptr[i + 1]]
+
+
+def voxel_size(median_depth_m: float, cfg: FusionConfig) -> float:
+    """The voxel edge for a scene whose frames' median depth is ``median_depth_m``."""
+    if cfg.voxel_m is not None:
+        return float(cfg.voxel_m)
+    return float(np.clip(median_depth_m / cfg.depth_per_voxel, cfg.min_voxel_m, cfg.max_voxel_m))
+
+
+def _extrinsic(cam_from_world: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3] = cam_from_world
+    return T
+
+
+def integrate(frames: Iterable[FusionFrame], voxel_m: float, cfg: FusionConfig = FusionConfig()) -> FusedMap:
+    """TSDF-fuse the frames into a mesh and a point cloud (world frame, metres).
+
+    Raises:
+        ValueError: when nothing could be fused (no valid depth in any frame).
+    """
+    import open3d as o3d
+    import open3d.core as o3c
+
+    cpu = o3c.Device("CPU:0")
+    vbg = o3d.t.geometry.VoxelBlockGrid(
+        attr_names=("tsdf", "weight", "color"), attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
+        attr_channels=((1), (1), (3)), voxel_size=voxel_m, block_resolution=16, block_count=cfg.block_count,
+        device=cpu)
+    trunc_mult, depth_max = float(cfg.trunc_voxels), float(cfg.depth_max_m)
+    n = 0
+    clock = time.perf_counter()
+    for f in frames:
+        d = np.where(np.isfinite(f.depth) & (f.depth > 0), f.depth, 0).astype(np.float32)
+        if not d.any():
+            continue
+        depth = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(d)))
+        color = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(f.color.astype(np.float32) / 255.0)))
+        K = o3c.Tensor(np.asarray(f.K, np.float64))
+        T = o3c.Tensor(_extrinsic(np.asarray(f.cam_from_world, np.float64)))
+        blocks = vbg.compute_unique_block_coordinates(depth, K, T, 1.0, depth_max, trunc_mult)
+        vbg.integrate(blocks, depth, color, K, K, T, 1.0, depth_max, trunc_mult)
+        n += 1
+    if n == 0:
+        raise ValueError("no frame has valid depth: nothing to fuse")
+    seconds = {"integrate": time.perf_counter() - clock}
+    clock = time.perf_counter()
+    mesh = vbg.extract_triangle_mesh(weight_threshold=cfg.weight_threshold).to_legacy()
+    mesh.compute_vertex_normals()
+    pcd = vbg.extract_point_cloud(weight_threshold=cfg.weight_threshold).to_legacy()
+    if not pcd.has_normals():
+        pcd.estimate_normals()
+
+    def rgb(c: np.ndarray) -> np.ndarray:
+        return (np.clip(c, 0, 1) * 255 + 0.5).astype(np.uint8) if len(c) else np.zeros((0, 3), np.uint8)
+
+    return FusedMap(voxel_m, voxel_m * trunc_mult,
+                    np.asarray(mesh.vertices, np.float32), np.asarray(mesh.triangles, np.int32),
+                    rgb(np.asarray(mesh.vertex_colors)), np.asarray(mesh.vertex_normals, np.float32),
+                    np.asarray(pcd.points, np.float32), rgb(np.asarray(pcd.colors)),
+                    np.asarray(pcd.normals, np.float32), n, seconds | {"extract": time.perf_counter() - clock})
+
+
+def fuse_labels(positions: np.ndarray, frames: Iterable[FusionFrame], cfg: FusionConfig = FusionConfig()
+                ) -> LabelFusion:
+    """Majority label (weighted by confidence) of the frames that saw each position.
+
+    Args:
+        positions: (N, 3) world metres.
+        frames: frames with ``labels`` (and optionally ``confidence``; 1 where None). Frames
+            without labels still count as having seen a position.
+    """
+    n = len(positions)
+    votes = np.zeros((n, len(Label)), np.float32)
+    seen_rows: list[np.ndarray] = []
+    seen_frames: list[np.ndarray] = []
+    P = np.c_[positions.astype(np.float64), np.ones(n)]
+    for f in frames:
+        h, w = f.depth.shape
+        cam = P @ _extrinsic(np.asarray(f.cam_from_world, np.float64))[:3].T
+        z = cam[:, 2]
+        front = z > 1e-6
+        uv = np.full((n, 2), -1, np.int64)
+        uv[front] = np.floor((cam[front, :2] / z[front, None]) @ f.K[:2, :2].T + f.K[:2, 2]).astype(np.int64)
+        inside = front & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+        rows = np.flatnonzero(inside)
+        d = f.depth[uv[rows, 1], uv[rows, 0]]
+        with np.errstate(invalid="ignore"):
+            ok = np.isfinite(d) & (np.abs(d - z[rows]) <= cfg.visibility_tol * z[rows])
+        rows = rows[ok]
+        if not len(rows):
+            continue
+        seen_rows.append(rows)
+        seen_frames.append(np.full(len(rows), f.idx, np.int32))
+        if f.labels is not None:
+            lab = f.labels[uv[rows, 1], uv[rows, 0]]
+            wgt = f.confidence[uv[rows, 1], uv[rows, 0]] if f.confidence is not None else np.ones(len(rows))
+            np.add.at(votes, (rows, lab.astype(np.int64)), wgt.astype(np.float32))
+    # Fold the perception labels into the map's four.
+    folded = np.zeros((n, len(MAP_LABELS)), np.float32)
+    for lab, target in _TO_MAP.items():
+        folded[:, MAP_LABELS.index(target)] += votes[:, int(lab)]
+    total = folded.sum(axis=1)
+    win = np.argmax(folded, axis=1)
+    labels = np.array([int(m) for m in MAP_LABELS], np.uint8)[win]
+    labels[total == 0] = Label.OTHER
+    confidence = np.where(total > 0, folded[np.arange(n), win] / np.maximum(total, 1e-12), 0).astype(np.float32)
+    rows = np.concatenate(seen_rows) if seen_rows else np.zeros(0, np.int64)
+    frm = np.concatenate(seen_frames) if seen_frames else np.zeros(0, np.int32)
+    order = np.lexsort((frm, rows))
+    ptr = np.zeros(n + 1, np.int64)
+    np.add.at(ptr, rows + 1, 1)
+    return LabelFusion(labels, confidence, np.cumsum(ptr), frm[order])
