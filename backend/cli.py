@@ -58,6 +58,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     for v in result["versions"]:
         print(f"frames of {result['site']}/{v}: {ws.version_dir(result['site'], v)}")
     print(f"store: {ws.db_path}")
+    for v, files in result["exports"].items():
+        print(f"map of {result['site']}/{v}: " + ", ".join(files))
     if not args.no_view:
         print("(the viewer is not part of this release yet: nothing to serve; results are in the store above)")
     return 0
@@ -108,6 +110,26 @@ def _pose_config(args: argparse.Namespace, camera_height_default: float | None):
                                  scale_factor=args.scale_factor))
 
 
+def _depth_config(args: argparse.Namespace):
+    from dataclasses import replace
+
+    from backend.depth import DepthConfig
+
+    cfg = DepthConfig(backend=args.dense_depth, model=args.depth_model)
+    return replace(cfg, stereo=replace(cfg.stereo, width=args.depth_width)) if args.depth_width else cfg
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from backend.export import export_map, parse_labels
+
+    ws = Workspace.resolve(args.workspace)
+    files = export_map(ws, args.site, args.version, args.format, Path(args.out).expanduser(), overwrite=args.force,
+                       labels=parse_labels(args.labels))
+    for f in files:
+        print(f)
+    return 0
+
+
 def cmd_process(args: argparse.Namespace) -> int:
     from backend.pipeline import process
     from backend.pose import PoseConfig
@@ -117,7 +139,7 @@ def cmd_process(args: argparse.Namespace) -> int:
     ws = Workspace.resolve(args.workspace)
     if not args.boundaries and (ws.root / "obstacle-boundaries.json").exists():
         args.boundaries = str(ws.root / "obstacle-boundaries.json")  # refitted by `train-obstacles`
-    configs = {"pose": _pose_config(args, PoseConfig().align.camera_height_m),
+    configs = {"pose": _pose_config(args, PoseConfig().align.camera_height_m), "depth": _depth_config(args),
                "perceive": PerceiveConfig(perception=_perception_config(args))}
     results = process(ws, args.site, args.version, configs=configs, force=tuple(args.force or ()), until=args.until)
     for name, summary in results.items():
@@ -162,6 +184,16 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from backend.evaluate import eval_poses, format_poses
 
     dataset = Path(args.dataset).expanduser().resolve()
+    if args.kind == "fusion":
+        from backend.evaluate_fusion import eval_fusion, format_fusion
+        from backend.perceive import PerceiveConfig
+
+        result = eval_fusion(dataset, stride=args.stride, limit=args.limit, depth=_depth_config(args),
+                             pose=_pose_config(args, None), perceive=PerceiveConfig(perception=_perception_config(args)))
+        print(format_fusion(result))
+        if args.json:
+            Path(args.json).write_text(json.dumps(result, indent=1))
+        return 0
     if args.kind != "poses":
         from tqdm import tqdm
 
@@ -297,14 +329,31 @@ def build_parser() -> argparse.ArgumentParser:
                                                             "(default: the paper's; process: the workspace's "
                                                             "obstacle-boundaries.json when there is one)")
 
+    def depth_options(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--dense-depth", choices=("plane-sweep", "depth-anything-v2"), default="plane-sweep",
+                       help="dense depth per frame: stereo between posed neighbours (default), or the Depth "
+                            "Anything V2 model (--depth-model) fitted to the SfM points")
+        p.add_argument("--depth-width", type=int, metavar="PX", help="width of the depth maps (default 320)")
+
     p = sub.add_parser("process", parents=[common], help="run the pipeline stages not yet done for SITE/VERSION")
     p.add_argument("site")
     p.add_argument("version")
     pose_options(p)
+    depth_options(p)
     perception_options(p)
     p.add_argument("--force", action="append", metavar="STAGE", help="re-run this stage even if done (repeatable)")
     p.add_argument("--until", metavar="STAGE", help="stop after this stage")
     p.set_defaults(func=cmd_process)
+
+    p = sub.add_parser("export", parents=[common], help="write the fused map of SITE/VERSION as GLB or PLY")
+    p.add_argument("site")
+    p.add_argument("version")
+    p.add_argument("--format", choices=("glb", "ply"), required=True)
+    p.add_argument("--out", required=True, metavar="PATH",
+                   help="the file to write (PLY: also PATH.points.ply; both: a PATH.json sidecar)")
+    p.add_argument("--labels", metavar="LIST", help="only these labels, e.g. floor,wall (default: all)")
+    p.add_argument("--force", action="store_true", help="replace existing files")
+    p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("frames", parents=[common], help="list the frames of SITE/VERSION (pose, points, reason)")
     p.add_argument("site")
@@ -313,14 +362,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_frames)
 
     p = sub.add_parser("eval", parents=[common], help="measure a stage against ground truth")
-    p.add_argument("kind", choices=("poses", "floor", "vp", "obstacles"))
+    p.add_argument("kind", choices=("poses", "floor", "vp", "obstacles", "fusion"))
     p.add_argument("dataset", help="poses: a sequence folder (frame-N.color.*, frame-N.pose.txt, "
                                    "camera-intrinsics.txt); floor: images/ + masks/ [+ ignore_masks/]; vp: York Urban "
-                                   "(ground_truth.json + images/); obstacles: a labelled image folder (labels.csv)")
+                                   "(ground_truth.json + images/); obstacles: a labelled image folder (labels.csv); "
+                                   "fusion: a sequence folder with frame-N.depth.png")
     p.add_argument("--stride", type=int, default=1, help="every Nth frame")
     p.add_argument("--limit", type=int, default=None, help="at most N frames (after the stride)")
     p.add_argument("--json", metavar="PATH", help="also write the figures as JSON")
     pose_options(p)
+    depth_options(p)
     perception_options(p)
     p.set_defaults(func=cmd_eval)
 

@@ -1,4 +1,5 @@
-"""``mapreview demo``: generate the demo site, ingest and process both versions."""
+"""``mapreview demo``: generate the demo site, ingest and process both versions, and export
+their maps (``WORKSPACE/exports/demo/VERSION.glb`` and ``.ply``)."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import sys
 from dataclasses import asdict
 from pathlib import Path
 
+from backend.export import FORMATS, export_map
 from backend.ingest import INGEST, IngestConfig
 from backend.pipeline import process
 from backend.stage import StageContext, run_stage
@@ -46,4 +48,14 @@ def run_demo(workspace: Workspace, cfg: DriveConfig = DriveConfig()) -> dict:
         if not INGEST.is_done(ctx):
             run_stage(ctx, INGEST)
         done[version] = process(workspace, SITE_NAME, version)
-    return {"drive": str(drive), "site": SITE_NAME, "versions": list(VERSIONS), "stages": done}
+    exports = {}
+    for version in VERSIONS:
+        # Exported again when the map was fused again (or a file is missing); else kept.
+        fused_now = done[version].get("fuse") is not None
+        exports[version] = []
+        for fmt in FORMATS:
+            out = workspace.root / "exports" / SITE_NAME / f"{version}.{fmt}"
+            if fused_now or not out.exists():
+                export_map(workspace, SITE_NAME, version, fmt, out, overwrite=True)
+            exports[version].append(str(out))
+    return {"drive": str(drive), "site": SITE_NAME, "versions": list(VERSIONS), "stages": done, "exports": exports}

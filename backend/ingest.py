@@ -19,7 +19,9 @@ from pathlib import Path
 import cv2
 import duckdb
 
+from backend.depth import DEPTH_DIR
 from backend.errors import MapreviewError
+from backend.fuse import map_dirs
 from backend.perceive import PERCEPTION_DIR
 from backend.pose import POSE_TABLES
 from backend.stage import Stage, StageContext, config_dict
@@ -30,7 +32,7 @@ from reconstruction.frames import (
 
 _FRAMES_PREFIX = "frames-"
 #: Tables of results computed from a version's frames: replaced frames invalidate them.
-DERIVED_TABLES = ("detections", *POSE_TABLES)
+DERIVED_TABLES = ("detections", "depth_maps", "maps", *POSE_TABLES)
 
 
 @dataclass(frozen=True)
@@ -137,8 +139,9 @@ def run(ctx: StageContext) -> dict:
         shutil.rmtree(staging, ignore_errors=True)
         raise
     _remove_unreferenced(version_dir, {folder})
-    # The perception files belonged to the frames just replaced (their detections are gone).
-    shutil.rmtree(version_dir / PERCEPTION_DIR, ignore_errors=True)
+    # Depth, perception and map files belonged to the frames just replaced (their rows are gone).
+    for derived in (version_dir / DEPTH_DIR, version_dir / PERCEPTION_DIR, *map_dirs(version_dir)):
+        shutil.rmtree(derived, ignore_errors=True)
     return summary
 
 

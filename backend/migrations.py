@@ -144,4 +144,37 @@ MIGRATIONS += (
     )),
 )
 
+MIGRATIONS += (
+    Migration(3, "depth and fuse stages: per-frame depth maps, the fused map of a version", (
+        """CREATE TABLE depth_maps (
+            version_id INTEGER NOT NULL,
+            frame_idx INTEGER NOT NULL,
+            run_id INTEGER NOT NULL,
+            depth_path VARCHAR NOT NULL,      -- uint16 millimetres, 0 = unknown; relative to the version folder
+            confidence_path VARCHAR NOT NULL, -- uint8, confidence x 255
+            width INTEGER NOT NULL,
+            height INTEGER NOT NULL,
+            K DOUBLE[9] NOT NULL,             -- intrinsics at this size, row-major
+            valid_fraction DOUBLE NOT NULL,
+            median_m DOUBLE,
+            PRIMARY KEY (version_id, frame_idx)
+        )""",
+        """CREATE TABLE maps (
+            version_id INTEGER PRIMARY KEY,
+            run_id INTEGER NOT NULL,
+            voxel_m DOUBLE NOT NULL,
+            trunc_m DOUBLE NOT NULL,
+            frames INTEGER NOT NULL,          -- frames integrated
+            vertices INTEGER NOT NULL,
+            faces INTEGER NOT NULL,
+            points INTEGER NOT NULL,
+            mesh_path VARCHAR NOT NULL,       -- PLY with label and confidence per vertex
+            cloud_path VARCHAR NOT NULL,      -- PLY with label and confidence per point
+            seen_path VARCHAR NOT NULL,       -- npz: the frames that saw each vertex / point (CSR)
+            labels JSON NOT NULL,             -- label name -> vertex count
+            summary JSON NOT NULL             -- timings and settings
+        )""",
+    )),
+)
+
 LATEST = MIGRATIONS[-1].version

@@ -32,6 +32,7 @@ import cv2
 import duckdb
 import numpy as np
 
+from backend.depth import read_depth_png
 from backend.errors import MapreviewError
 from backend.perception_pool import perceiver, perception_map
 from backend.stage import Stage, StageContext, config_dict
@@ -41,6 +42,7 @@ from perception.overlay import draw_overlay
 from perception.pipeline import PerceptionConfig
 from reconstruction.floor_homography import floor_evidence, floor_homography
 from reconstruction.frames import FrameSourceError, decode_image
+from reconstruction.sfm import camera_matrix
 
 #: The version's folder of this stage's files (and its cache).
 PERCEPTION_DIR = "perception"
@@ -78,10 +80,8 @@ def _drive_geometry(idx: int, poses: dict[int, np.ndarray], model: str, params: 
     Args:
         seen: every observation of the version (columns frame_idx, u, v, x, y, z), ordered by frame.
     """
-    # COLMAP's parameter order: fx, fy, cx, cy for the two-focal models, else f, cx, cy, ...
-    two = model in ("PINHOLE", "OPENCV", "FULL_OPENCV", "OPENCV_FISHEYE")
-    fx, fy = (params[0], params[1]) if two else (params[0], params[0])
-    cx, cy = (params[2], params[3]) if two else (params[1], params[2])
+    K = camera_matrix(model, params)
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     T = poses[idx]
     hint: dict = {"horizon_v": horizon_row(T, fy, cy), "focal_px": float(fy)}
     centre_z = float(-(T[:, :3].T @ T[:, 3])[2])  # the camera's height above the floor (z = 0)
@@ -97,7 +97,7 @@ def _drive_geometry(idx: int, poses: dict[int, np.ndarray], model: str, params: 
     out: dict = {"hint": hint}
     nb = _floor_neighbour(idx, poses, centre_z)
     if nb is not None:
-        out.update(K=[[fx, 0, cx], [0, fy, cy], [0, 0, 1]], pose=T.tolist(),
+        out.update(K=K.tolist(), pose=T.tolist(),
                    neighbour={"path": str(image_of[nb]), "pose": poses[nb].tolist()})
     return out
 
@@ -117,14 +117,15 @@ def _floor_neighbour(idx: int, poses: dict[int, np.ndarray], height: float) -> i
     return None
 
 
-def _key(cfg: PerceiveConfig) -> str:
-    return hashlib.sha1(json.dumps(config_dict(cfg.perception), sort_keys=True).encode()).hexdigest()[:12]
+def _key(cfg: PerceiveConfig, depth_run: int | None) -> str:
+    text = json.dumps({"perception": config_dict(cfg.perception), "depth_run": depth_run}, sort_keys=True)
+    return hashlib.sha1(text.encode()).hexdigest()[:12]
 
 
 def is_done(ctx: StageContext) -> bool:
     with ctx.store.reader() as con:
         last = ctx.store.last_run(con, ctx.site, ctx.version, "perceive")
-        before = [ctx.store.last_run(con, ctx.site, ctx.version, s) for s in ("ingest", "pose")]
+        before = [ctx.store.last_run(con, ctx.site, ctx.version, s) for s in ("ingest", "pose", "depth")]
     if last is None or any(b is not None and b["run_id"] > last["run_id"] for b in before):
         return False
     return last["config"] == config_dict(ctx.config)
@@ -143,6 +144,11 @@ def _perceive_frame(job: dict) -> dict:
     else:
         rgb = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
         hint = SceneHint(**job["hint"])
+        if job.get("depth_path"):
+            try:
+                hint.depth_m = read_depth_png(Path(job["depth_path"]))
+            except MapreviewError:
+                pass  # the drive's depth is a help, not a need: the backend's depth stands in
         nb = job.get("neighbour")
         other = cv2.imread(nb["path"], cv2.IMREAD_GRAYSCALE) if nb else None  # evidence only: may fail
         if other is not None and other.shape == img.shape[:2]:
@@ -194,6 +200,9 @@ def run(ctx: StageContext) -> dict:
         rows = con.execute("SELECT idx, image_path, registered, cam_from_world, camera_model, camera_params "
                            "FROM frames WHERE version_id = ? ORDER BY idx", [vid]).fetchall()
         rec = con.execute("SELECT alignment FROM reconstructions WHERE version_id = ?", [vid]).fetchone()
+        depth_run = ctx.store.last_run(con, ctx.site, ctx.version, "depth")
+        depth_of = dict(con.execute("SELECT frame_idx, depth_path FROM depth_maps WHERE version_id = ?",
+                                    [vid]).fetchall()) if cfg.use_poses else {}
         seen = con.execute("SELECT t.frame_idx, t.u, t.v, p.x, p.y, p.z FROM point_tracks t JOIN sparse_points p "
                            "USING (version_id, point_id) WHERE t.version_id = ? ORDER BY t.frame_idx",
                            [vid]).fetchnumpy()
@@ -201,7 +210,7 @@ def run(ctx: StageContext) -> dict:
         raise MapreviewError(f"{ctx.site}/{ctx.version} has no frames; ingest a drive first")
     metric = rec is not None and json.loads(rec[0]).get("scale_source") not in (None, "none")
     out_root = ctx.version_dir / PERCEPTION_DIR
-    out_dir = out_root / f"cache-{_key(cfg)}"
+    out_dir = out_root / f"cache-{_key(cfg, depth_run['run_id'] if depth_run and depth_of else None)}"
     out_dir.mkdir(parents=True, exist_ok=True)
     poses = {idx: np.asarray(pose, float).reshape(3, 4) for idx, _, reg, pose, _, _ in rows if reg and pose}
     image_of = {idx: ctx.version_dir / image_path for idx, image_path, *_ in rows}
@@ -210,6 +219,8 @@ def run(ctx: StageContext) -> dict:
         job = {"idx": idx, "path": str(ctx.version_dir / image_path), "out_dir": str(out_dir), "hint": {}}
         if cfg.use_poses and registered and pose is not None and params:
             job.update(_drive_geometry(idx, poses, model, params, seen, metric, image_of))
+            if idx in depth_of and metric:
+                job["depth_path"] = str(ctx.version_dir / depth_of[idx])
         jobs.append(job)
     results: dict[int, dict] = {}
     bar = ctx.progress(len(jobs), "perceive")

@@ -1,7 +1,6 @@
 """The pipeline: its stages declared once, in order, and ``process`` to run what is not done.
 
-Order: ingest -> pose -> depth -> perceive -> fuse. Only implemented stages are listed in
-:data:`STAGES`; each later stage is appended here when it lands.
+Order: ingest -> pose -> depth -> perceive -> fuse.
 """
 
 from __future__ import annotations
@@ -9,14 +8,16 @@ from __future__ import annotations
 from dataclasses import fields
 from typing import Any
 
+from backend.depth import DEPTH
 from backend.errors import MapreviewError
+from backend.fuse import FUSE
 from backend.ingest import INGEST, IngestConfig
 from backend.perceive import PERCEIVE
 from backend.pose import POSE
 from backend.stage import Stage, StageContext, run_stage
 from backend.workspace import Workspace
 
-STAGES: tuple[Stage, ...] = (INGEST, POSE, PERCEIVE)
+STAGES: tuple[Stage, ...] = (INGEST, POSE, DEPTH, PERCEIVE, FUSE)
 
 
 def stage(name: str) -> Stage:

@@ -39,6 +39,9 @@ class SceneHint:
     #: (N, 4) reconstructed points seen in the image: u, v (input pixels), depth along the
     #: optical axis and height above the floor, both in camera heights; None: single image.
     points: np.ndarray | None = None
+    #: (H', W') float32 metric depth of the frame from the drive's geometry (metres, NaN unknown,
+    #: any size: it is resized to the image); it replaces the backend's depth where known.
+    depth_m: np.ndarray | None = None
 
 
 class DepthBackend(Protocol):

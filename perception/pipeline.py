@@ -132,7 +132,10 @@ class Perceiver:
         else:
             horizon, horizon_source = cfg.default_horizon * h, "default"
         scene = SceneHint(horizon_v=horizon, focal_px=focal or float(w), camera_height_m=hint.camera_height_m)
-        depth = self.depth.estimate(small, scene)
+        drive = None
+        if hint.depth_m is not None and hint.camera_height_m:
+            drive = cv2.resize(hint.depth_m.astype(np.float32), (w, h), interpolation=cv2.INTER_NEAREST)
+        depth = _with_drive_depth(self.depth.estimate(small, scene), drive)
         lap("depth")
         segments = self.segmenter.segment(small)
         lap("segmentation")
@@ -143,7 +146,7 @@ class Perceiver:
         lap("floor")
         if self.depth.uses_floor:
             scene.floor = floor.mask
-            depth = self.depth.estimate(small, scene)
+            depth = _with_drive_depth(self.depth.estimate(small, scene), drive)
             lap("depth")
         row = horizon if self.depth.uses_floor else None
         if self.depth.uses_floor and not _floor_reaches(floor.mask, horizon, cfg):
@@ -204,6 +207,16 @@ class Perceiver:
         outside = self.cfg.outside_keeps or ("edge" if self.depth.uses_floor else "depth")
         fused, region = fuse_vps(edge_pt, dvp, shape, self.cfg.pyramid, outside)
         return edge_pt, dvp, fused, region
+
+
+def _with_drive_depth(depth: Depth, drive: np.ndarray | None) -> Depth:
+    """The backend's depth with the drive's metric depth where that is known (metres; the
+    backend's own values fill the rest when they are metric too)."""
+    if drive is None:
+        return depth
+    known = np.isfinite(drive)
+    rest = depth.depth if depth.metric else np.full_like(drive, np.nan)
+    return Depth(np.where(known, drive, rest).astype(np.float32), True, f"drive+{depth.source}")
 
 
 def _floor_reaches(floor: np.ndarray, horizon_v: float, cfg: PerceptionConfig) -> bool:

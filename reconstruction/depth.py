@@ -18,6 +18,7 @@ depths, and (:func:`consistency`) when neighbours' depth maps agree with it geom
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import cv2
@@ -190,7 +191,9 @@ def plane_sweep(ref: np.ndarray, K: np.ndarray, ref_pose: np.ndarray, others: li
     fronto = _sweep(ref, mu_r, var_r, K, others, rel, np.array([0.0, 0.0, 1.0]), 1.0 / inv, cfg)
     best, q, interior = _winner(fronto, inv)
     depth = 1.0 / q
-    median = np.nanmedian(np.where(np.isfinite(fronto), fronto, np.nan), axis=0)
+    with warnings.catch_warnings():  # pixels no neighbour sees: NaN, as they should be
+        warnings.simplefilter("ignore", RuntimeWarning)
+        median = np.nanmedian(fronto, axis=0)
 
     up_cam = R_r[:, 2]  # world z in the reference camera's axes
     height = float(-(R_r.T @ t_r)[2])  # camera height above the floor

@@ -5,11 +5,11 @@ empty volume in open3d 0.20) integrates colour + depth frames; the mesh comes ou
 cubes and the point cloud as the zero crossings. All coordinates are world frame, metres, Z up.
 
 **Voxel size from the scene scale**: the median depth of the frames over
-:attr:`FusionConfig.depth_per_voxel` (a 2 m median depth gives 1 cm voxels), clipped to
-``[min_voxel_m, max_voxel_m]``; the truncation distance is ``trunc_voxels`` voxels.
-A pixel of a W-pixel-wide depth map with focal f covers ``depth / f``: at 320 px and a 60°
-field of view, 2 m deep pixels are 7 mm wide, so the voxel roughly matches what the depth
-resolves.
+:attr:`FusionConfig.depth_per_voxel` (a 2 m median depth gives 1.3 cm voxels), clipped to
+``[min_voxel_m, max_voxel_m]``; the truncation distance is ``trunc_voxels`` voxels. A pixel of
+a W-pixel-wide depth map with focal f covers ``depth / f``: at 320 px and a 65° field of view,
+2 m deep pixels are 8 mm wide, so the voxel roughly matches what the depth resolves, and the
+truncation (13 cm at 2 m) covers stereo's depth error at the far end of the range.
 
 **Labels**: every vertex (or point) is projected into every frame; a frame *saw* it when the
 vertex falls inside the image and the frame's depth there agrees with the vertex's depth
@@ -40,13 +40,16 @@ class FusionConfig:
     """TSDF and label-fusion settings. Lengths in metres."""
 
     voxel_m: float | None = None  #: None: from the scene scale (module docstring)
-    depth_per_voxel: float = 200.0
+    depth_per_voxel: float = 150.0
     min_voxel_m: float = 0.005
     max_voxel_m: float = 0.05
-    trunc_voxels: float = 4.0
+    #: Truncation in voxels: stereo depth errs by ~1.5 % (6 cm at 4 m); a band narrower than
+    #: that drops far surfaces (demo completeness 71 % at 4 voxels, 87 % at 10).
+    trunc_voxels: float = 10.0
     depth_max_m: float = 8.0  #: depths beyond this are not integrated
-    #: A surface needs this much integrated weight (about: frames that saw it) to be extracted.
-    weight_threshold: float = 2.0
+    #: A surface needs this much integrated weight (about: frames that saw it) to be extracted;
+    #: above 1, one frame's stray depth does not make a surface.
+    weight_threshold: float = 1.5
     block_count: int = 40000  #: initial hash-map size (grows as needed)
     visibility_tol: float = 0.03  #: relative depth agreement for "the frame saw this vertex"
 
@@ -89,6 +92,7 @@ class LabelFusion:
     confidence: np.ndarray  #: (N,) float32 0..1, the winning label's share of the votes
     frame_ptr: np.ndarray  #: (N + 1,) int64 CSR offsets into ``frame_idx``
     frame_idx: np.ndarray  #: (sum,) int32 frames that saw each position
+    votes: np.ndarray  #: (N, len(MAP_LABELS)) float32 vote weight per map label
 
     def frames_of(self, i: int) -> np.ndarray:
         """Frame indices that saw position ``i``."""
@@ -205,4 +209,70 @@ def fuse_labels(positions: np.ndarray, frames: Iterable[FusionFrame], cfg: Fusio
     order = np.lexsort((frm, rows))
     ptr = np.zeros(n + 1, np.int64)
     np.add.at(ptr, rows + 1, 1)
-    return LabelFusion(labels, confidence, np.cumsum(ptr), frm[order])
+    return LabelFusion(labels, confidence, np.cumsum(ptr), frm[order], folded)
+
+
+@dataclass(frozen=True)
+class StructureConfig:
+    """Geometric label rules of :func:`refine_labels` (world Z up, floor at z = 0, metres)."""
+
+    floor_band_m: float = 0.03  #: a floor point lies within this height of z = 0 ...
+    floor_normal_z: float = 0.8  #: ... and faces up (normal z above this)
+    wall_normal_z: float = 0.3  #: wall candidates face sideways (|normal z| below this)
+    wall_cell_m: float = 0.15  #: floor cells for the wall test
+    wall_min_top_m: float = 2.0  #: a wall's cell has surface up to this height (objects end lower)
+    ceiling_normal_z: float = -0.8  #: a ceiling faces down ...
+    ceiling_min_z_m: float = 1.5  #: ... and lies above this
+    obstacle_max_z_m: float = 2.0  #: what stands on the floor below this is an obstacle
+    rule_confidence: float = 0.6  #: confidence of a label given by these rules alone
+
+
+def refine_labels(positions: np.ndarray, normals: np.ndarray, fused: LabelFusion,
+                  cfg: StructureConfig = StructureConfig()) -> LabelFusion:
+    """The map's labels from perception's votes and the map's geometry.
+
+    Perception labels floor and the obstacles in the driving path; it says nothing of walls,
+    and a frame sees most objects only off its path. The aligned map knows more: the floor is
+    z = 0; walls face sideways where the surface above the same floor cell reaches wall height;
+    the ceiling faces down from above; anything else standing below ``obstacle_max_z_m`` is an
+    obstacle (a picture on a wall is part of the wall). In that order of precedence; perception's obstacle votes
+    win over "other". Confidence: the final label's share of the frames' votes, at least
+    ``rule_confidence`` where a rule gave the label.
+
+    Args:
+        positions: (N, 3), normals: (N, 3) world frame.
+    """
+    labels = fused.labels.copy()
+    by_rule = np.zeros(len(labels), bool)
+    nz = normals[:, 2]
+    z = positions[:, 2]
+    floor = (np.abs(z) <= cfg.floor_band_m) & (nz >= cfg.floor_normal_z)
+    ceiling = (nz <= cfg.ceiling_normal_z) & (z >= cfg.ceiling_min_z_m)
+    # Walls: sideways-facing surface in a floor cell whose surface reaches wall height. Objects
+    # end lower; a wall is seen to its top from farther back along the drive.
+    side = (np.abs(nz) < cfg.wall_normal_z) & ~floor & ~ceiling
+    cell = np.floor(positions[:, :2] / cfg.wall_cell_m).astype(np.int64)
+    _, col = np.unique(cell, axis=0, return_inverse=True)
+    col = col.ravel()
+    top = np.full(col.max() + 1 if len(col) else 0, -np.inf)
+    np.maximum.at(top, col[~ceiling], z[~ceiling])
+    wall = side & (top[col] >= cfg.wall_min_top_m)
+    perceived_obstacle = labels == Label.OBSTACLE
+    labels[:] = Label.OTHER
+    standing = (z > cfg.floor_band_m) & (z < cfg.obstacle_max_z_m) & ~ceiling
+    for mask, lab in ((standing, Label.OBSTACLE), (perceived_obstacle, Label.OBSTACLE), (ceiling, Label.OTHER),
+                      (wall, Label.WALL), (floor, Label.FLOOR)):
+        labels[mask] = lab  # later rules take precedence
+        by_rule |= mask
+    share = _vote_share(fused, labels)
+    confidence = np.where(by_rule, np.maximum(share, cfg.rule_confidence), share).astype(np.float32)
+    return LabelFusion(labels, confidence, fused.frame_ptr, fused.frame_idx, fused.votes)
+
+
+def _vote_share(fused: LabelFusion, labels: np.ndarray) -> np.ndarray:
+    total = fused.votes.sum(axis=1)
+    lookup = np.zeros(len(Label), np.int64)
+    for i, lab in enumerate(MAP_LABELS):
+        lookup[int(lab)] = i
+    col = lookup[labels]
+    return np.where(total > 0, fused.votes[np.arange(len(labels)), col] / np.maximum(total, 1e-12), 0.0)

@@ -385,3 +385,12 @@ def _failure_message(names: list[str], unregistered: dict[int, str], n_registere
         why.append("frames overlap but their poses could not be estimated: check that the frames are one drive in "
                    "order, from one camera")
     return f"only {n_registered} of {len(names)} frames could be posed. " + "; ".join(why)
+
+
+def camera_matrix(model: str, params: list[float]) -> np.ndarray:
+    """(3, 3) K of a COLMAP camera (distortion ignored). COLMAP's parameter order: fx, fy, cx,
+    cy for the two-focal models, else f, cx, cy, ..."""
+    two = model in ("PINHOLE", "OPENCV", "FULL_OPENCV", "OPENCV_FISHEYE")
+    fx, fy = (params[0], params[1]) if two else (params[0], params[0])
+    cx, cy = (params[2], params[3]) if two else (params[1], params[2])
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])

@@ -1,5 +1,6 @@
-"""`mapreview demo` end to end, as the README runs it: both versions generated, ingested and
-posed, with the poses checked against the generator's exact ground truth."""
+"""`mapreview demo` end to end, as the README runs it: both versions generated, ingested,
+posed, given depth, perceived, fused and exported, with the poses and the maps checked against
+the generator's exact ground truth."""
 
 from __future__ import annotations
 
@@ -8,12 +9,21 @@ import subprocess
 import sys
 
 import numpy as np
+import open3d as o3d
 import pytest
 
 from backend.cli import main
+from backend.plyio import read_ply
 from backend.workspace import Workspace
 from reconstruction.align import camera_centers
 from reconstruction.pose_metrics import ate_rmse
+
+
+def _map_path(ws, version):
+    store = Workspace(ws).store()
+    with store.reader() as con:
+        vid = store.require_version(con, "demo", version)
+        return con.execute("SELECT mesh_path FROM maps WHERE version_id = ?", [vid]).fetchone()[0]
 
 
 def _poses(ws, version):
@@ -34,7 +44,7 @@ def test_demo_end_to_end(tmp_path, capsys):
     cmd = [sys.executable, "-m", "backend.cli", "--workspace", str(ws), "demo", "--no-view"]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr
-    assert "stages done: ingest, pose, perceive" in out.stdout
+    assert "stages done: ingest, pose, depth, perceive, fuse" in out.stdout
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert again.returncode == 0 and "rendering" not in again.stderr  # nothing re-rendered or re-run
 
@@ -44,11 +54,11 @@ def test_demo_end_to_end(tmp_path, capsys):
     assert site["name"] == "demo" and [v["name"] for v in site["versions"]] == ["v1", "v2"]
     for v in site["versions"]:
         assert {"name", "frames", "registered", "stages_done"} <= set(v)
-        assert v["frames"] == 48 and v["registered"] == 48 and v["stages_done"] == ["ingest", "pose", "perceive"]
+        assert v["frames"] == 48 and v["registered"] == 48 and v["stages_done"] == ["ingest", "pose", "depth", "perceive", "fuse"]
     store = Workspace(ws).store()
     with store.reader() as con:
         assert con.execute("SELECT stage, count(*) FROM runs WHERE status = 'done' GROUP BY 1 ORDER BY 1"
-                           ).fetchall() == [("ingest", 2), ("perceive", 2), ("pose", 2)]
+                           ).fetchall() == [("depth", 2), ("fuse", 2), ("ingest", 2), ("perceive", 2), ("pose", 2)]
         # Every frame of both versions perceived, each module stored (issue 4).
         assert con.execute("SELECT module, count(*) FROM detections GROUP BY 1 ORDER BY 1").fetchall() == [
             (m, 96) for m in sorted(("floor", "vp", "gap", "dispersion", "depth", "fused"))]
@@ -74,3 +84,18 @@ def test_demo_end_to_end(tmp_path, capsys):
         assert n_points > 3000 and n_tracked == n_points and n_obs > 2 * n_points
         assert all(f[2] > 50 for f in frames)
         assert list((ws / "sites" / "demo" / version / "colmap").glob("pycolmap.log.*"))
+
+        # Issue 5: the fused map lies on the true surfaces, and both exports exist.
+        glb = ws / "exports" / "demo" / f"{version}.glb"
+        assert glb.exists() and (ws / "exports" / "demo" / f"{version}.ply").exists()
+        assert f"map of demo/{version}: {glb}" in out.stdout
+        mesh = read_ply(ws / "sites" / "demo" / version / _map_path(ws, version))
+        meshes = [o3d.io.read_triangle_mesh(str(truth / o["mesh"])) for o in json.loads(
+            (truth / "drive.json").read_text())["objects"]]
+        scene = o3d.t.geometry.RaycastingScene()
+        for m in meshes:
+            scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(m))
+        dist = scene.compute_distance(o3d.core.Tensor(mesh.xyz[::7])).numpy()
+        assert np.median(dist) < 0.04  # our poses and scale (<= 3 % off) and our depth; eval fusion: 1.7 cm
+        floor = mesh.labels == 1
+        assert floor.mean() > 0.2 and np.median(np.abs(mesh.xyz[floor, 2])) < 0.02

@@ -31,9 +31,13 @@ def test_perceive_stage_stores_every_module_and_resumes(small_drive, tmp_path, c
     shutil.copy(small_drive / "v1" / "camera-intrinsics.txt", src)
     ws = tmp_path / "ws"
     assert main(["--workspace", str(ws), "ingest", "s", "v1", str(src), "--fps", "0", "--blur-ratio", "0"]) == 0
+    assert main(["--workspace", str(ws), "process", "s", "v1", "--until", "depth"]) == 0
     # A frame already perceived by a run that was killed: its cached result is used as it is.
     version_dir = Workspace(ws).version_dir("s", "v1")
-    cache = version_dir / "perception" / f"cache-{_key(PerceiveConfig())}"
+    store = Workspace(ws).store()
+    with store.reader() as con:
+        depth_run = store.last_run(con, "s", "v1", "depth")["run_id"]
+    cache = version_dir / "perception" / f"cache-{_key(PerceiveConfig(), depth_run)}"
     cache.mkdir(parents=True)
     (cache / "frame-3.json").write_text(json.dumps({"idx": 3, "error": "marker from the killed run"}))
     assert main(["--workspace", str(ws), "process", "s", "v1"]) == 0

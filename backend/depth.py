@@ -1,0 +1,288 @@
+"""The ``depth`` stage: dense metric depth for every registered frame (after ``pose``).
+
+Backends (:mod:`reconstruction.depth`): ``plane-sweep`` (default, weight-free): stereo against
+the neighbouring posed frames, checked for consistency between neighbours, holes filled with
+image segments' planes; ``depth-anything-v2``: the ONNX model's relative inverse depth fitted
+(scale and shift, robustly) to the SfM points each frame saw.
+
+Files: ``VERSION/depth/maps-XXXXXXXX/frame-N.depth.png`` (uint16 millimetres, 0 = unknown) and
+``frame-N.conf.png`` (uint8, confidence × 255), at the stage's width (320 px by default); the
+``depth_maps`` table lists them with their intrinsics. Resumable like ``perceive``: each frame's
+intermediate results go to ``VERSION/depth/cache-KEY/`` (KEY: the config and the pose run) as
+they are computed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import duckdb
+import numpy as np
+
+from backend.errors import MapreviewError
+from backend.stage import Stage, StageContext, config_dict
+from backend.workers import process_map
+from reconstruction.depth import (StereoConfig, consistency, depth_range, fill_planar, fit_to_points, plane_sweep,
+                                  scale_intrinsics, select_neighbours)
+from reconstruction.frames import FrameSourceError, decode_image
+from reconstruction.sfm import camera_matrix
+
+DEPTH_DIR = "depth"
+BACKENDS = ("plane-sweep", "depth-anything-v2")
+
+
+@dataclass(frozen=True)
+class DepthConfig:
+    """Settings of the depth stage."""
+
+    backend: str = "plane-sweep"  #: one of :data:`BACKENDS`
+    stereo: StereoConfig = field(default_factory=StereoConfig)
+    #: Depth Anything V2 model: a path or a name of :data:`perception.models.MODELS`.
+    model: str = "depth-anything-v2-small"
+    workers: int = 0  #: 0: one per core (at most 2)
+
+    def __post_init__(self) -> None:
+        if self.backend not in BACKENDS:
+            raise MapreviewError(f"unknown depth backend {self.backend!r}; choose one of {', '.join(BACKENDS)}")
+
+
+def write_depth_png(path: Path, depth: np.ndarray) -> None:
+    """(H, W) float32 metres (NaN unknown) as uint16 millimetres (0 unknown)."""
+    mm = np.where(np.isfinite(depth), np.clip(np.round(depth * 1000), 0, 65535), 0).astype(np.uint16)
+    cv2.imwrite(str(path), mm)
+
+
+def read_depth_png(path: Path) -> np.ndarray:
+    """(H, W) float32 metres, NaN unknown, from a uint16 millimetre PNG."""
+    mm = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if mm is None or mm.dtype != np.uint16 or mm.ndim != 2:
+        raise MapreviewError(f"{path}: not a uint16 depth PNG")
+    return np.where(mm > 0, mm.astype(np.float32) / 1000.0, np.nan).astype(np.float32)
+
+
+def _key(cfg: DepthConfig, pose_run: int) -> str:
+    text = json.dumps({"config": config_dict(cfg) | {"workers": None}, "pose_run": pose_run}, sort_keys=True)
+    return hashlib.sha1(text.encode()).hexdigest()[:12]
+
+
+def _grey(path: str, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """(grey float32, RGB uint8) of the image at ``size`` (w, h)."""
+    bgr = cv2.resize(decode_image(Path(path)), size, interpolation=cv2.INTER_AREA)
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY).astype(np.float32), cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def _sweep_frame(job: dict) -> dict:
+    """Pass 1: the frame's raw stereo depth and score, kept in the cache."""
+    out = Path(job["cache"]) / f"raw-{job['idx']}.npz"
+    if out.exists():
+        return {"idx": job["idx"]}
+    t0 = time.perf_counter()
+    size = tuple(job["size"])
+    cfg = StereoConfig(**job["stereo"])
+    try:
+        ref, _ = _grey(job["path"], size)
+        others = [_grey(p, size)[0] for p in job["neighbour_paths"]]
+    except FrameSourceError as exc:
+        return {"idx": job["idx"], "error": str(exc)}
+    depth, score = plane_sweep(ref, np.asarray(job["K"]), np.asarray(job["pose"]), others,
+                               [np.asarray(p) for p in job["neighbour_poses"]], job["near"], job["far"], cfg)
+    np.savez_compressed(out, depth=depth, score=score, seconds=time.perf_counter() - t0)
+    return {"idx": job["idx"]}
+
+
+def _finish_frame(job: dict) -> dict:
+    """Pass 2: consistency with the neighbours' raw depths, hole filling; the final PNGs."""
+    cache, idx = Path(job["cache"]), job["idx"]
+    done = cache / f"frame-{idx}.json"
+    if done.exists():
+        return json.loads(done.read_text())
+    t0 = time.perf_counter()
+    cfg = StereoConfig(**job["stereo"])
+    raw = np.load(cache / f"raw-{idx}.npz")
+    depth, score = raw["depth"], raw["score"]
+    others = [np.load(cache / f"raw-{j}.npz")["depth"] for j in job["neighbours"]]
+    agree = consistency(depth, np.asarray(job["K"]), np.asarray(job["pose"]), others,
+                        [np.asarray(p) for p in job["neighbour_poses"]], cfg.agree_rel)
+    need = min(cfg.min_agree, len(others))
+    keep = np.isfinite(depth) & (agree >= need)
+    depth = np.where(keep, depth, np.nan).astype(np.float32)
+    conf = np.where(keep, score * np.clip(agree / max(len(others), 1) + 0.5, 0, 1), 0).astype(np.float32)
+    stereo_valid = float(keep.mean())
+    if cfg.fill:
+        _, rgb = _grey(job["path"], tuple(job["size"]))
+        depth, conf = fill_planar(depth, conf, rgb, np.asarray(job["K"]), cfg)
+    result = _write(cache, idx, depth, conf, float(raw["seconds"]) + time.perf_counter() - t0)
+    result["stereo_valid"] = stereo_valid
+    done.write_text(json.dumps(result))
+    return result
+
+
+_model = None
+
+
+def _load_model(model: str) -> None:
+    global _model
+    from perception.onnx_backends import DepthAnythingV2
+
+    _model = DepthAnythingV2(model)
+
+
+def _model_frame(job: dict) -> dict:
+    """Depth Anything V2 on one frame, fitted to its SfM points."""
+    cache, idx = Path(job["cache"]), job["idx"]
+    done = cache / f"frame-{idx}.json"
+    if done.exists():
+        return json.loads(done.read_text())
+    t0 = time.perf_counter()
+    try:
+        _, rgb = _grey(job["path"], tuple(job["size"]))
+    except FrameSourceError as exc:
+        return {"idx": idx, "error": str(exc)}
+    pred = _model.inverse_depth(rgb)
+    uvz = np.asarray(job["points"], float).reshape(-1, 3)
+    depth = fit_to_points(pred, uvz[:, :2], uvz[:, 2], inverse=True)
+    if depth is None:
+        return {"idx": idx, "error": f"too few SfM points ({len(uvz)}) to scale the model's depth"}
+    conf = np.where(np.isfinite(depth), 0.5, 0).astype(np.float32)
+    result = _write(cache, idx, depth, conf, time.perf_counter() - t0)
+    done.write_text(json.dumps(result))
+    return result
+
+
+def _write(cache: Path, idx: int, depth: np.ndarray, conf: np.ndarray, seconds: float) -> dict:
+    write_depth_png(cache / f"frame-{idx}.depth.png", depth)
+    cv2.imwrite(str(cache / f"frame-{idx}.conf.png"), np.round(np.clip(conf, 0, 1) * 255).astype(np.uint8))
+    valid = np.isfinite(depth)
+    return {"idx": idx, "valid": float(valid.mean()), "seconds": seconds,
+            "median_m": float(np.median(depth[valid])) if valid.any() else None}
+
+
+def is_done(ctx: StageContext) -> bool:
+    with ctx.store.reader() as con:
+        last = ctx.store.last_run(con, ctx.site, ctx.version, "depth")
+        pose = ctx.store.last_run(con, ctx.site, ctx.version, "pose")
+    if last is None or pose is None or pose["run_id"] > last["run_id"]:
+        return False
+    return last["config"] == config_dict(ctx.config)
+
+
+def run(ctx: StageContext) -> dict:
+    cfg: DepthConfig = ctx.config
+    store = ctx.store
+    with store.reader() as con:
+        vid = store.require_version(con, ctx.site, ctx.version)
+        pose_run = store.last_run(con, ctx.site, ctx.version, "pose")
+        rows = con.execute("SELECT idx, image_path, cam_from_world, camera_model, camera_params, width, height "
+                           "FROM frames WHERE version_id = ? AND registered ORDER BY idx", [vid]).fetchall()
+        seen = con.execute("SELECT t.frame_idx, t.u, t.v, p.x, p.y, p.z FROM point_tracks t JOIN sparse_points p "
+                           "USING (version_id, point_id) WHERE t.version_id = ? ORDER BY t.frame_idx",
+                           [vid]).fetchnumpy()
+    if pose_run is None or not rows:
+        raise MapreviewError(f"{ctx.site}/{ctx.version} has no registered frames; run the pose stage first")
+    width, height = rows[0][5], rows[0][6]
+    w = min(cfg.stereo.width, width)
+    size = (w, round(height * w / width))
+    sx, sy = size[0] / width, size[1] / height
+    poses = {r[0]: np.asarray(r[2], float).reshape(3, 4) for r in rows}
+    paths = {r[0]: str(ctx.version_dir / r[1]) for r in rows}
+    K_full = {r[0]: camera_matrix(r[3], r[4]) for r in rows}
+
+    # Per frame: its SfM points' pixels (at the depth size) and depths.
+    points: dict[int, np.ndarray] = {}
+    for idx, T in poses.items():
+        sel = slice(*np.searchsorted(seen["frame_idx"], [idx, idx + 1]))
+        world = np.c_[seen["x"][sel], seen["y"][sel], seen["z"][sel]]
+        z = world @ T[2, :3] + T[2, 3]
+        points[idx] = np.c_[seen["u"][sel] * sx, seen["v"][sel] * sy, z]
+    ranges = {i: depth_range(p[:, 2], cfg.stereo) for i, p in points.items()}
+    known = [r for r in ranges.values() if r is not None]
+    if not known:
+        raise MapreviewError(f"{ctx.site}/{ctx.version}: no frame saw enough SfM points to bound its depth")
+    fallback = (float(np.median([r[0] for r in known])), float(np.median([r[1] for r in known])))
+
+    root = ctx.version_dir / DEPTH_DIR
+    cache = root / f"cache-{_key(cfg, pose_run['run_id'])}"
+    cache.mkdir(parents=True, exist_ok=True)
+    stereo = config_dict(cfg.stereo)
+    base = {idx: {"idx": idx, "path": paths[idx], "size": list(size), "cache": str(cache), "stereo": stereo,
+                  "K": scale_intrinsics(K_full[idx], sx, sy).tolist(), "pose": poses[idx].tolist()} for idx in poses}
+    bar = ctx.progress(None, "depth")
+
+    def tick(done: int, total: int) -> None:
+        bar.total = total
+        bar.update()
+
+    failed: dict[int, str] = {}
+    try:
+        if cfg.backend == "plane-sweep":
+            neighbours = {}
+            for idx in poses:
+                near, far = ranges[idx] or fallback
+                scene = float(np.median(points[idx][:, 2])) if ranges[idx] else 0.5 * (near + far)
+                neighbours[idx] = select_neighbours(idx, poses, scene, cfg.stereo)
+                base[idx].update(near=near, far=far, neighbours=neighbours[idx],
+                                 neighbour_paths=[paths[j] for j in neighbours[idx]],
+                                 neighbour_poses=[poses[j].tolist() for j in neighbours[idx]])
+            no_pair = [i for i, n in neighbours.items() if not n]
+            for i in no_pair:
+                failed[i] = "no neighbour frame with a usable baseline for stereo"
+            jobs = [base[i] for i in poses if i not in failed]
+            bar.set_description(f"{ctx.site}/{ctx.version} depth: stereo")
+            for r in process_map(_sweep_frame, jobs, cfg.workers, tick):
+                if "error" in r:
+                    failed[r["idx"]] = r["error"]
+            for job in jobs:  # consistency needs the neighbours' raw depths
+                job["neighbours"] = [j for j in job["neighbours"] if j not in failed]
+                job["neighbour_poses"] = [poses[j].tolist() for j in job["neighbours"]]
+            jobs = [j for j in jobs if j["idx"] not in failed]
+            bar.reset()
+            bar.set_description(f"{ctx.site}/{ctx.version} depth: consistency")
+            results = list(process_map(_finish_frame, jobs, cfg.workers, tick))
+        else:
+            jobs = [base[i] | {"points": points[i].tolist()} for i in poses]
+            results = list(process_map(_model_frame, jobs, cfg.workers, tick, _load_model, (cfg.model,)))
+    finally:
+        bar.close()
+    for r in results:
+        if "error" in r:
+            failed[r["idx"]] = r["error"]
+    ok = {r["idx"]: r for r in results if "error" not in r}
+    for i, err in sorted(failed.items()):
+        ctx.note(f"frame {i}: no depth: {err}")
+    if not ok:
+        raise MapreviewError(f"{ctx.site}/{ctx.version}: no frame got a depth map (first: {failed[min(failed)]})")
+
+    files = f"maps-{uuid.uuid4().hex[:8]}"
+    staging = root / files
+    staging.mkdir()
+    for i in ok:
+        for kind in ("depth.png", "conf.png"):
+            shutil.copy2(cache / f"frame-{i}.{kind}", staging / f"frame-{i}.{kind}")
+
+    def write(con: duckdb.DuckDBPyConnection, run_id: int) -> None:
+        con.execute("DELETE FROM depth_maps WHERE version_id = ?", [vid])
+        con.executemany("INSERT INTO depth_maps VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)", [
+            (vid, i, run_id, f"{DEPTH_DIR}/{files}/frame-{i}.depth.png", f"{DEPTH_DIR}/{files}/frame-{i}.conf.png",
+             size[0], size[1], np.asarray(base[i]["K"]).ravel().tolist(), r["valid"], r["median_m"])
+            for i, r in sorted(ok.items())])
+
+    summary = {"frames": len(poses), "with_depth": len(ok), "failed": len(failed), "backend": cfg.backend,
+               "size": list(size), "valid_fraction": float(np.mean([r["valid"] for r in ok.values()])),
+               "seconds_per_frame": float(np.mean([r["seconds"] for r in ok.values()]))}
+    if cfg.backend == "plane-sweep":
+        summary["stereo_valid_fraction"] = float(np.mean([r["stereo_valid"] for r in ok.values()]))
+    ctx.commit(write, summary)
+    for old in root.iterdir():  # after the commit: older runs' files and this run's cache
+        if old.name != files:
+            shutil.rmtree(old, ignore_errors=True)
+    return summary
+
+
+DEPTH = Stage("depth", DepthConfig, run, is_done)

@@ -1,0 +1,213 @@
+"""``mapreview eval fusion SEQUENCE_DIR``: the fused map against ground truth.
+
+The sequence (``frame-N.color.*``, ``frame-N.depth.png`` in millimetres, ``frame-N.pose.txt``
+camera-to-world, ``camera-intrinsics.txt``; the demo drive adds ``drive.json`` with its meshes
+and ``frame-N.label.png``) runs through the whole pipeline in a scratch workspace: our poses,
+our depth, our labels, no ground-truth depth. Our map is brought into the ground truth's frame
+by the Sim(3) (Umeyama) of the camera centres, then:
+
+- ``accuracy_median_m``: median distance from our mesh vertices to the reference surface: the
+  demo's exact meshes, else a mesh fused by our TSDF from the ground-truth depth and poses;
+- ``completeness_5cm``: share of the ground-truth visible surface (every frame's ground-truth
+  depth back-projected, thinned to 2 cm) within 5 cm of our mesh;
+- ``fusion_check_median_m``: the ground-truth depth through our fusion, against the exact
+  meshes (demo) or the raw back-projected depth (checks the fusion alone);
+- ``label_accuracy``: per map label, the share of our vertices whose nearest ground-truth visible
+  point (within 5 cm) has that label and that we labelled so (null without label images).
+"""
+
+from __future__ import annotations
+
+import json
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from backend.depth import DepthConfig
+from backend.errors import MapreviewError
+from backend.evaluate import read_sequence
+from backend.perceive import PerceiveConfig
+from backend.plyio import read_ply
+from backend.pose import PoseConfig
+from backend.workspace import Workspace
+from perception.labels import Label
+from reconstruction.depth import scale_intrinsics
+from reconstruction.fusion import _TO_MAP, MAP_LABELS, FusionConfig, FusionFrame, integrate, voxel_size
+from reconstruction.pose_metrics import umeyama
+
+SITE, VERSION = "eval", "sequence"
+
+
+def _gt_frames(seq, names: list[str], size: tuple[int, int], K: np.ndarray) -> list[FusionFrame]:
+    """Ground-truth depth (resized to ``size``), colour and labels of the sequence's frames."""
+    out = []
+    for i, name in enumerate(names):
+        stem = name.split(".color.")[0]
+        d = cv2.imread(str(seq.folder / f"{stem}.depth.png"), cv2.IMREAD_UNCHANGED)
+        if d is None:
+            raise MapreviewError(f"{seq.folder / (stem + '.depth.png')}: missing or unreadable ground-truth depth")
+        depth = cv2.resize(d, size, interpolation=cv2.INTER_NEAREST).astype(np.float32) / 1000.0
+        depth[depth <= 0] = np.nan
+        rgb = cv2.cvtColor(cv2.resize(cv2.imread(str(seq.folder / name)), size, interpolation=cv2.INTER_AREA),
+                           cv2.COLOR_BGR2RGB)
+        lab = cv2.imread(str(seq.folder / f"{stem}.label.png"), cv2.IMREAD_UNCHANGED)
+        lab = cv2.resize(lab, size, interpolation=cv2.INTER_NEAREST) if lab is not None else None
+        out.append(FusionFrame(i, depth, rgb, K, np.linalg.inv(seq.world_from_cam[i])[:3], lab))
+    return out
+
+
+def _backproject(frames: list[FusionFrame], depth_max: float) -> tuple[np.ndarray, np.ndarray | None]:
+    """(N, 3) world points of every valid ground-truth pixel and (N,) their map labels."""
+    pts, labs = [], []
+    for f in frames:
+        v, u = np.nonzero(np.isfinite(f.depth) & (f.depth <= depth_max))
+        z = f.depth[v, u].astype(np.float64)
+        cam = np.linalg.inv(f.K) @ np.stack([u + 0.5, v + 0.5, np.ones_like(z)]) * z
+        pts.append((f.cam_from_world[:, :3].T @ (cam - f.cam_from_world[:, 3:4])).T)
+        if f.labels is not None:
+            labs.append(f.labels[v, u])
+    labels = np.concatenate(labs) if len(labs) == len(frames) else None
+    return np.vstack(pts), labels
+
+
+def _thin(points: np.ndarray, labels: np.ndarray | None, cell: float) -> tuple[np.ndarray, np.ndarray | None]:
+    """One point per ``cell``-sized voxel (uniform over the surface, not over pixels)."""
+    _, first = np.unique(np.floor(points / cell).astype(np.int64), axis=0, return_index=True)
+    return points[first], (labels[first] if labels is not None else None)
+
+
+def _distances(points: np.ndarray, vertices: np.ndarray | None = None, faces: np.ndarray | None = None,
+               meshes: list | None = None) -> np.ndarray:
+    """Distance of each point to a triangle mesh (or to several open3d meshes)."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    if meshes is not None:
+        for m in meshes:
+            scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(m))
+    else:
+        scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32)))
+    return scene.compute_distance(o3d.core.Tensor(points.astype(np.float32))).numpy()
+
+
+def eval_fusion(folder: Path, *, stride: int = 1, limit: int | None = None, depth: DepthConfig = DepthConfig(),
+                pose: PoseConfig = PoseConfig(), perceive: PerceiveConfig = PerceiveConfig(),
+                fusion: FusionConfig = FusionConfig(), work_dir: Path | None = None) -> dict:
+    """Run the pipeline on the sequence and measure its map (module docstring). Returns the
+    DESIGN.md keys ``frames``, ``accuracy_median_m``, ``completeness_5cm``, ``label_accuracy``
+    and details."""
+    import open3d as o3d
+    from scipy.spatial import cKDTree
+
+    from backend.ingest import INGEST, IngestConfig
+    from backend.pipeline import process
+    from backend.stage import StageContext, run_stage
+
+    seq = read_sequence(folder, stride, limit)
+    height = seq.drive["config"]["camera_height_m"] if seq.drive else None
+    pose = replace(pose, sfm=replace(pose.sfm, intrinsics=seq.intrinsics, camera_model="PINHOLE"),
+                   align=replace(pose.align, camera_height_m=height))
+    with tempfile.TemporaryDirectory() as tmp:
+        work = Path(work_dir or tmp)
+        images = work / "images"
+        images.mkdir(parents=True, exist_ok=True)
+        for name in seq.names:
+            link = images / name
+            if not link.exists():
+                link.symlink_to((seq.folder / name).resolve())
+        ws = Workspace(work / "workspace")
+        t0 = time.perf_counter()
+        ctx = StageContext(ws, SITE, VERSION, "ingest", IngestConfig(source=str(images), fps=0.0))
+        if not INGEST.is_done(ctx):
+            run_stage(ctx, INGEST)
+        process(ws, SITE, VERSION, configs={"pose": pose, "depth": depth, "perceive": perceive})
+        seconds = time.perf_counter() - t0
+        store = ws.store()
+        with store.reader() as con:
+            vid = store.require_version(con, SITE, VERSION)
+            mesh_path, summary = con.execute("SELECT mesh_path, summary FROM maps WHERE version_id = ?",
+                                             [vid]).fetchone()
+            frames = con.execute("SELECT idx, cam_from_world FROM frames WHERE version_id = ? AND registered "
+                                 "ORDER BY idx", [vid]).fetchall()
+            size = con.execute("SELECT width, height FROM depth_maps WHERE version_id = ? LIMIT 1", [vid]).fetchone()
+            runs = {r[0]: json.loads(r[1]) for r in con.execute(
+                "SELECT stage, summary FROM runs WHERE site = ? AND version = ? AND status = 'done'",
+                [SITE, VERSION]).fetchall()}
+        ours = read_ply(ws.version_dir(SITE, VERSION) / mesh_path)
+    summary = json.loads(summary)
+    order = [f[0] for f in frames]
+    cams = np.stack([np.asarray(f[1], float).reshape(3, 4) for f in frames])
+    centres = -np.einsum("nji,nj->ni", cams[:, :, :3], cams[:, :, 3])
+    s, R, t = umeyama(centres, seq.world_from_cam[order][:, :3, 3])
+    vertices = (s * ours.xyz.astype(np.float64) @ R.T + t)
+
+    fx, fy, cx, cy = seq.intrinsics
+    K_full = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+    w0 = int(round(2 * cx)) or size[0]
+    K = scale_intrinsics(K_full, size[0] / w0)
+    gt = _gt_frames(seq, seq.names, tuple(size), K)
+    raw, raw_labels = _backproject(gt, fusion.depth_max_m)
+    visible, visible_labels = _thin(raw, raw_labels, 0.02)
+
+    voxel = voxel_size(float(np.nanmedian(np.concatenate([f.depth.ravel() for f in gt]))), fusion)
+    reference = integrate(gt, voxel, fusion)  # the ground-truth depth through our fusion
+    meshes = None
+    if seq.drive and all("mesh" in o for o in seq.drive.get("objects", [])):
+        meshes = [o3d.io.read_triangle_mesh(str(seq.folder / o["mesh"])) for o in seq.drive["objects"]]
+        acc = _distances(vertices, meshes=meshes)
+        check = _distances(reference.vertices, meshes=meshes)
+        reference_kind = "ground-truth meshes"
+    else:
+        acc = _distances(vertices, reference.vertices, reference.faces)
+        check, _ = cKDTree(_thin(raw, None, voxel / 2)[0]).query(reference.vertices, distance_upper_bound=1.0)
+        reference_kind = "ground-truth depth fused by our TSDF"
+    comp = _distances(visible, vertices, ours.faces)
+
+    label_accuracy = completeness_by_label = None
+    if visible_labels is not None:
+        folded = np.array([int(_TO_MAP.get(Label(int(v)), Label.OTHER)) if v < len(Label) else 0
+                           for v in range(256)], np.uint8)[visible_labels]
+        completeness_by_label = {Label(int(v)).name.lower(): float(np.mean(comp[visible_labels == v] < 0.05))
+                                 for v in np.unique(visible_labels) if v < len(Label)}
+        dist, nearest = cKDTree(visible).query(vertices, distance_upper_bound=0.05)
+        near = np.isfinite(dist)
+        truth = folded[nearest[near]]
+        ours_near = ours.labels[near]
+        label_accuracy = {lab.name.lower(): (float(np.mean(ours_near[truth == lab] == lab))
+                                             if np.any(truth == lab) else None) for lab in MAP_LABELS}
+        label_accuracy["overall"] = float(np.mean(ours_near == truth))
+    return {
+        "dataset": str(folder), "frames": len(seq.names), "registered": len(order),
+        "accuracy_median_m": float(np.median(acc)), "accuracy_p90_m": float(np.percentile(acc, 90)),
+        "completeness_5cm": float(np.mean(comp < 0.05)), "completeness_2cm": float(np.mean(comp < 0.02)),
+        "completeness_5cm_by_label": completeness_by_label,
+        "fusion_check_median_m": float(np.median(check[np.isfinite(check)])), "reference": reference_kind,
+        "label_accuracy": label_accuracy, "sim3_scale": float(s), "voxel_m": summary["voxel_m"],
+        "vertices": summary["vertices"], "depth_valid_fraction": runs["depth"]["valid_fraction"],
+        "depth_ms_per_frame": 1000 * runs["depth"]["seconds_per_frame"],
+        "integrate_ms_per_frame": summary["ms_per_frame_integrate"], "pipeline_seconds": seconds,
+        "seconds_per_frame": seconds / len(seq.names),
+    }
+
+
+def format_fusion(r: dict) -> str:
+    """The figures of :func:`eval_fusion` as a table."""
+    lab = r["label_accuracy"]
+    rows = [
+        ("frames", f"{r['frames']} ({r['registered']} registered)"),
+        ("accuracy (median, p90)", f"{r['accuracy_median_m'] * 100:.2f} cm, {r['accuracy_p90_m'] * 100:.2f} cm "
+                                   f"to the {r['reference']}"),
+        ("completeness", f"{r['completeness_5cm']:.1%} within 5 cm, {r['completeness_2cm']:.1%} within 2 cm"),
+        ("fusion alone (GT depth)", f"{r['fusion_check_median_m'] * 100:.2f} cm median"),
+        ("label accuracy", "n/a" if lab is None else ", ".join(
+            f"{k} {v:.1%}" for k, v in lab.items() if v is not None)),
+        ("depth", f"{r['depth_ms_per_frame']:.0f} ms/frame, {r['depth_valid_fraction']:.1%} of pixels"),
+        ("integration", f"{r['integrate_ms_per_frame']:.0f} ms/frame (voxel {r['voxel_m'] * 100:.2f} cm)"),
+        ("pipeline", f"{r['seconds_per_frame']:.2f} s/frame end to end"),
+    ]
+    width = max(len(k) for k, _ in rows)
+    return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)

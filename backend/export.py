@@ -1,0 +1,162 @@
+"""``mapreview export``: a version's fused map as GLB or PLY, with a JSON sidecar.
+
+- **GLB** (trimesh): glTF's axes (Y up, metres; the map's world (x, y, z) Z up becomes
+  (x, z, -y)), one node per label (``floor``, ``wall``, ``obstacle``, ``other``) so BIM tools can
+  toggle them, vertex colours, and the site, version, export time, scale source in the scene's
+  ``extras``.
+- **PLY**: ``OUT`` is the mesh and ``OUT`` with ``.points.ply`` the point cloud, both in the
+  map's own frame (Z up, metres) with ``label`` and ``confidence`` per vertex (:mod:`backend.plyio`).
+- **Sidecar** ``OUT`` with ``.json``: the coordinate convention, the label ids, the frames
+  (image, intrinsics, camera-to-world pose in the exported frame) and the files written.
+
+Existing files are never replaced unless ``overwrite``; with ``root`` (the viewer's export
+folder) any path outside it is refused.
+"""
+
+from __future__ import annotations
+
+import json
+from datetime import datetime, timezone
+from importlib import metadata
+from pathlib import Path
+
+import numpy as np
+
+from backend.errors import MapreviewError
+from backend.plyio import PlyMap, read_ply, write_ply
+from backend.workspace import Workspace
+from perception.labels import LABEL_COLORS, Label
+from reconstruction.fusion import MAP_LABELS
+from reconstruction.sfm import camera_matrix
+
+FORMATS = ("glb", "ply")
+#: Z-up map frame -> glTF's Y-up frame (a rotation of -90 degrees about x).
+GLTF_FROM_MAP = np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]])
+
+
+def _targets(out: Path, fmt: str) -> list[Path]:
+    files = [out, out.with_name(out.stem + ".json")]
+    if fmt == "ply":
+        files.insert(1, out.with_name(out.stem + ".points.ply"))
+    return files
+
+
+def parse_labels(text: str | None) -> set[Label] | None:
+    """``floor,wall`` -> {Label.FLOOR, Label.WALL}; None for all labels."""
+    if not text:
+        return None
+    names = {lab.name.lower(): lab for lab in MAP_LABELS}
+    out = set()
+    for part in text.split(","):
+        if part.strip().lower() not in names:
+            raise MapreviewError(f"unknown label {part.strip()!r}; the map's labels are {', '.join(names)}")
+        out.add(names[part.strip().lower()])
+    return out
+
+
+def export_map(workspace: Workspace, site: str, version: str, fmt: str, out: Path, *, overwrite: bool = False,
+               labels: set[Label] | None = None, root: Path | None = None) -> list[Path]:
+    """Write the map of site/version to ``out`` (and its companions); returns the files written.
+
+    Raises:
+        MapreviewError: unknown format, no fused map, a file that exists (without ``overwrite``),
+            a path outside ``root``.
+    """
+    if fmt not in FORMATS:
+        raise MapreviewError(f"unknown export format {fmt!r}; choose one of {', '.join(FORMATS)}")
+    out = Path(out)
+    if out.suffix.lower() != f".{fmt}":
+        out = out.with_name(out.name + f".{fmt}")
+    if root is not None:
+        base = Path(root).resolve()
+        if not out.resolve().is_relative_to(base):
+            raise MapreviewError(f"{out}: exports go inside {base}")
+    targets = _targets(out, fmt)
+    existing = [str(p) for p in targets if p.exists()]
+    if existing and not overwrite:
+        raise MapreviewError(f"{', '.join(existing)}: already exists (use --force to replace)")
+    store = workspace.store()
+    with store.reader() as con:
+        vid = store.require_version(con, site, version)
+        row = con.execute("SELECT mesh_path, cloud_path, voxel_m, summary FROM maps WHERE version_id = ?",
+                          [vid]).fetchone()
+        if row is None:
+            raise MapreviewError(f"{site}/{version} has no fused map; run `mapreview process {site} {version}`")
+        rec = con.execute("SELECT alignment FROM reconstructions WHERE version_id = ?", [vid]).fetchone()
+        frames = con.execute("SELECT idx, image_path, cam_from_world, camera_model, camera_params, width, height "
+                             "FROM frames WHERE version_id = ? AND registered ORDER BY idx", [vid]).fetchall()
+    vdir = workspace.version_dir(site, version)
+    mesh = read_ply(vdir / row[0])
+    alignment = json.loads(rec[0]) if rec else {}
+    keep = labels or set(MAP_LABELS)
+    info = {"site": site, "version": version, "exported_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            "generator": f"mapreview {_version()}", "units": "metres", "scale_source": alignment.get("scale_source"),
+            "scale_uncertainty": alignment.get("scale_uncertainty"), "voxel_m": row[2],
+            "labels": {lab.name.lower(): int(lab) for lab in MAP_LABELS if lab in keep}}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if fmt == "glb":
+        _write_glb(out, mesh, keep, info)
+        frame_from_map = GLTF_FROM_MAP
+        convention = "glTF: Y up, metres, right-handed; the map's (x, y, z) with Z up is (x, z, -y) here"
+    else:
+        vertex_keep = np.isin(mesh.labels, [int(k) for k in keep])
+        sub = mesh.subset(vertex_keep)
+        comments = [f"mapreview map {site}/{version}", "frame: Z up, metres, floor at z = 0"]
+        write_ply(out, sub.xyz, sub.rgb, sub.normals, sub.labels, sub.confidence, sub.faces, comments)
+        cloud = read_ply(vdir / row[1])
+        sub = cloud.subset(np.isin(cloud.labels, [int(k) for k in keep]))
+        write_ply(targets[1], sub.xyz, sub.rgb, sub.normals, sub.labels, sub.confidence, None, comments)
+        frame_from_map = np.eye(3)
+        convention = "Z up, metres, right-handed, floor at z = 0 (the map's own frame)"
+    info["coordinate_frame"] = convention
+    info["frames"] = [_frame_entry(f, frame_from_map) for f in frames]
+    info["files"] = [p.name for p in targets]
+    targets[-1].write_text(json.dumps(info, indent=1))
+    return targets
+
+
+def _frame_entry(row: tuple, frame_from_map: np.ndarray) -> dict:
+    idx, image, pose, model, params, w, h = row
+    T = np.asarray(pose, float).reshape(3, 4)
+    world_from_cam = np.eye(4)
+    world_from_cam[:3, :3] = frame_from_map @ T[:, :3].T
+    world_from_cam[:3, 3] = frame_from_map @ (-T[:, :3].T @ T[:, 3])
+    return {"idx": idx, "image": image, "width": w, "height": h, "K": camera_matrix(model, params).tolist(),
+            "world_from_cam": world_from_cam.tolist(), "camera_axes": "OpenCV (x right, y down, z forward)"}
+
+
+def _write_glb(out: Path, mesh: PlyMap, keep: set[Label], info: dict) -> None:
+    import trimesh
+
+    if mesh.faces is None or not len(mesh.faces):
+        raise MapreviewError(f"{out}: the map has no faces to export")
+    lab = mesh.labels[mesh.faces]  # a face takes its vertices' majority label (else its first vertex's)
+    face_label = np.where(lab[:, 1] == lab[:, 2], lab[:, 1], lab[:, 0])
+    scene = trimesh.Scene()
+    xyz = mesh.xyz @ GLTF_FROM_MAP.T
+    normals = mesh.normals @ GLTF_FROM_MAP.T
+    for label in MAP_LABELS:
+        if label not in keep:
+            continue
+        faces = mesh.faces[face_label == label]
+        if not len(faces):
+            continue
+        used, inverse = np.unique(faces, return_inverse=True)
+        colors = np.c_[mesh.rgb[used], np.full(len(used), 255, np.uint8)]
+        part = trimesh.Trimesh(xyz[used], inverse.reshape(-1, 3), vertex_normals=normals[used],
+                               vertex_colors=colors, process=False)
+        name = label.name.lower()
+        part.metadata = {"label": name, "label_id": int(label), "label_color": list(LABEL_COLORS[label]),
+                         "mean_confidence": float(mesh.confidence[used].mean())}
+        scene.add_geometry(part, node_name=name, geom_name=name)
+    if not scene.geometry:
+        raise MapreviewError(f"{out}: no faces carry the labels asked for ({', '.join(info['labels'])})")
+    scene.metadata.update({k: v for k, v in info.items() if k != "frames"})
+    out.write_bytes(scene.export(file_type="glb"))
+
+
+def _version() -> str:
+    try:
+        return metadata.version("mapreview")
+    except metadata.PackageNotFoundError:
+        return "dev"

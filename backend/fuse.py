@@ -1,0 +1,163 @@
+"""The ``fuse`` stage: a version's depth maps, colours and perception labels into its map.
+
+Writes ``VERSION/map-XXXXXXXX/`` (a new folder per run, the old one removed after the commit):
+``mesh.ply`` and ``points.ply`` (:mod:`backend.plyio`: colour, normal, ``label`` and
+``confidence`` per vertex / point) and ``seen.npz`` (which frames saw each vertex and point,
+CSR: ``vertex_ptr``, ``vertex_frames``, ``point_ptr``, ``point_frames``), and one ``maps`` row.
+Labels: perception's label maps (``perceive``) vote, weighted by the depth's confidence, and
+the map's geometry decides walls, ceiling and what stands on the floor
+(:func:`reconstruction.fusion.refine_labels`).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import duckdb
+import numpy as np
+
+from backend.depth import read_depth_png
+from backend.errors import MapreviewError
+from backend.plyio import write_ply
+from backend.stage import Stage, StageContext, config_dict
+from perception.labels import Label
+from reconstruction.fusion import (FusionConfig, FusionFrame, StructureConfig, fuse_labels, integrate,
+                                   refine_labels, voxel_size)
+from reconstruction.frames import FrameSourceError, decode_image
+
+MAP_PREFIX = "map-"
+
+
+@dataclass(frozen=True)
+class FuseConfig:
+    """Settings of the fuse stage."""
+
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+    structure: StructureConfig = field(default_factory=StructureConfig)
+
+
+def map_dirs(version_dir: Path) -> list[Path]:
+    """The version's map folders (one after a clean run)."""
+    return sorted(version_dir.glob(f"{MAP_PREFIX}*")) if version_dir.exists() else []
+
+
+def load_frames(ctx_dir: Path, rows: list[tuple], with_labels: bool) -> tuple[list[FusionFrame], list[str]]:
+    """FusionFrames of the stored depth maps; problems (unreadable files) as notes."""
+    frames, notes = [], []
+    for idx, image_path, pose, depth_path, conf_path, w, h, K, labels_path in rows:
+        try:
+            depth = read_depth_png(ctx_dir / depth_path)
+            color = cv2.cvtColor(cv2.resize(decode_image(ctx_dir / image_path), (w, h), interpolation=cv2.INTER_AREA),
+                                 cv2.COLOR_BGR2RGB)
+        except (MapreviewError, FrameSourceError) as exc:
+            notes.append(f"frame {idx} left out of the map: {exc}")
+            continue
+        conf = cv2.imread(str(ctx_dir / conf_path), cv2.IMREAD_UNCHANGED)
+        conf = conf.astype(np.float32) / 255.0 if conf is not None and conf.shape == depth.shape else None
+        labels = None
+        if with_labels and labels_path:
+            lab = cv2.imread(str(ctx_dir / labels_path), cv2.IMREAD_UNCHANGED)
+            if lab is not None and lab.ndim == 2:
+                labels = cv2.resize(lab, (w, h), interpolation=cv2.INTER_NEAREST)
+        frames.append(FusionFrame(idx, depth, color, np.asarray(K, float).reshape(3, 3),
+                                  np.asarray(pose, float).reshape(3, 4), labels, conf))
+    return frames, notes
+
+
+def is_done(ctx: StageContext) -> bool:
+    with ctx.store.reader() as con:
+        last = ctx.store.last_run(con, ctx.site, ctx.version, "fuse")
+        before = [ctx.store.last_run(con, ctx.site, ctx.version, s) for s in ("depth", "perceive")]
+    if last is None or any(b is not None and b["run_id"] > last["run_id"] for b in before):
+        return False
+    return last["config"] == config_dict(ctx.config)
+
+
+def run(ctx: StageContext) -> dict:
+    cfg: FuseConfig = ctx.config
+    store = ctx.store
+    with store.reader() as con:
+        vid = store.require_version(con, ctx.site, ctx.version)
+        rows = con.execute(
+            "SELECT f.idx, f.image_path, f.cam_from_world, d.depth_path, d.confidence_path, d.width, d.height, d.K, "
+            "det.artifact FROM frames f JOIN depth_maps d ON d.version_id = f.version_id AND d.frame_idx = f.idx "
+            "LEFT JOIN detections det ON det.version_id = f.version_id AND det.frame_idx = f.idx "
+            "AND det.module = 'floor' WHERE f.version_id = ? AND f.registered ORDER BY f.idx", [vid]).fetchall()
+    if not rows:
+        raise MapreviewError(f"{ctx.site}/{ctx.version} has no depth maps; run the depth stage first")
+    frames, notes = load_frames(ctx.version_dir, rows, with_labels=True)
+    for n in notes:
+        ctx.note(n)
+    if not frames:
+        raise MapreviewError(f"{ctx.site}/{ctx.version}: no depth map could be read")
+    labelled = sum(f.labels is not None for f in frames)
+    if labelled < len(frames):
+        ctx.note(f"{len(frames) - labelled} of {len(frames)} frames have no perception labels (run perceive)")
+    median = float(np.nanmedian(np.concatenate([f.depth[np.isfinite(f.depth)] for f in frames])))
+    voxel = voxel_size(median, cfg.fusion)
+    bar = ctx.progress(3, "fuse")
+    try:
+        bar.set_description(f"{ctx.site}/{ctx.version} fuse: TSDF")
+        try:
+            fused = integrate(frames, voxel, cfg.fusion)
+        except ValueError as exc:
+            raise MapreviewError(f"{ctx.site}/{ctx.version}: {exc}") from None
+        bar.update()
+        bar.set_description(f"{ctx.site}/{ctx.version} fuse: labels")
+        t0 = time.perf_counter()
+        mesh_labels = refine_labels(fused.vertices, fused.vertex_normals,
+                                    fuse_labels(fused.vertices, frames, cfg.fusion), cfg.structure)
+        bar.update()
+        point_labels = refine_labels(fused.points, fused.point_normals,
+                                     fuse_labels(fused.points, frames, cfg.fusion), cfg.structure)
+        bar.update()
+        label_seconds = time.perf_counter() - t0
+    finally:
+        bar.close()
+
+    folder = f"{MAP_PREFIX}{uuid.uuid4().hex[:8]}"
+    out = ctx.version_dir / folder
+    out.mkdir(parents=True)
+    try:
+        write_ply(out / "mesh.ply", fused.vertices, fused.vertex_colors, fused.vertex_normals, mesh_labels.labels,
+                  mesh_labels.confidence, fused.faces)
+        write_ply(out / "points.ply", fused.points, fused.point_colors, fused.point_normals, point_labels.labels,
+                  point_labels.confidence)
+        np.savez_compressed(out / "seen.npz", vertex_ptr=mesh_labels.frame_ptr, vertex_frames=mesh_labels.frame_idx,
+                            point_ptr=point_labels.frame_ptr, point_frames=point_labels.frame_idx)
+    except BaseException:
+        shutil.rmtree(out, ignore_errors=True)
+        raise
+    counts = {Label(int(k)).name.lower(): int(v) for k, v in zip(*np.unique(mesh_labels.labels, return_counts=True))}
+    n = len(frames)
+    summary = {"frames": n, "voxel_m": voxel, "trunc_m": fused.trunc_m, "median_depth_m": median,
+               "vertices": len(fused.vertices), "faces": len(fused.faces), "points": len(fused.points),
+               "labels": counts, "ms_per_frame_integrate": 1000 * fused.seconds["integrate"] / n,
+               "seconds_extract": fused.seconds["extract"], "seconds_labels": label_seconds,
+               "labelled_frames": labelled}
+
+    def write(con: duckdb.DuckDBPyConnection, run_id: int) -> None:
+        con.execute("DELETE FROM maps WHERE version_id = ?", [vid])
+        con.execute("INSERT INTO maps VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                    [vid, run_id, voxel, fused.trunc_m, n, len(fused.vertices), len(fused.faces), len(fused.points),
+                     f"{folder}/mesh.ply", f"{folder}/points.ply", f"{folder}/seen.npz", json.dumps(counts),
+                     json.dumps(summary)])
+
+    try:
+        ctx.commit(write, summary)
+    except BaseException:
+        shutil.rmtree(out, ignore_errors=True)
+        raise
+    for old in map_dirs(ctx.version_dir):
+        if old.name != folder:
+            shutil.rmtree(old, ignore_errors=True)
+    return summary
+
+
+FUSE = Stage("fuse", FuseConfig, run, is_done)

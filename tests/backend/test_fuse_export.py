@@ -1,0 +1,108 @@
+"""The depth and fuse stages on a short drive, and `mapreview export` of the result: GLB with
+one node per label, Y up and metric; PLY with the label field; no overwriting; no paths outside
+the viewer's folder."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from backend.cli import main
+from backend.errors import MapreviewError
+from backend.export import export_map
+from backend.workspace import Workspace
+
+
+@pytest.fixture(scope="module")
+def fused_ws(small_drive, tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("fused")
+    src = tmp / "drive"
+    src.mkdir()
+    for i in range(14):
+        shutil.copy(small_drive / "v1" / f"frame-{i:06d}.color.png", src / f"frame-{i:06d}.color.png")
+    shutil.copy(small_drive / "v1" / "camera-intrinsics.txt", src)
+    ws = tmp / "ws"
+    assert main(["--workspace", str(ws), "ingest", "s", "v1", str(src), "--fps", "0", "--blur-ratio", "0"]) == 0
+    assert main(["--workspace", str(ws), "process", "s", "v1"]) == 0
+    return ws
+
+
+def test_depth_and_fuse_stages_store_the_map(fused_ws):
+    import open3d as o3d
+    from plyfile import PlyData
+
+    store = Workspace(fused_ws).store()
+    with store.reader() as con:
+        depth = con.execute("SELECT count(*), avg(valid_fraction), min(width), max(width) FROM depth_maps").fetchone()
+        row = con.execute("SELECT voxel_m, frames, vertices, faces, points, mesh_path, cloud_path, seen_path, labels "
+                          "FROM maps").fetchone()
+    assert depth[0] == 14 and depth[1] > 0.7 and depth[2] == depth[3] == 320  # the first frame has the least
+    voxel, frames, n_vertices, n_faces, n_points, mesh_path, cloud_path, seen_path, labels = row
+    assert 0.005 <= voxel <= 0.05 and frames == 14 and n_vertices > 1000 and n_faces > 1000
+    vdir = Workspace(fused_ws).version_dir("s", "v1")
+    mesh = o3d.io.read_triangle_mesh(str(vdir / mesh_path))
+    assert len(mesh.vertices) == n_vertices and len(mesh.triangles) == n_faces
+    ply = PlyData.read(str(vdir / cloud_path))
+    assert len(ply["vertex"]) == n_points and {"label", "confidence"} <= set(ply["vertex"].data.dtype.names)
+    # The floor is at z = 0 and labelled so.
+    v = ply["vertex"].data
+    floor = v["label"] == 1
+    assert json.loads(labels)["floor"] > 0 and np.median(np.abs(v["z"][floor])) < 0.01
+    seen = np.load(vdir / seen_path)
+    assert seen["vertex_ptr"][-1] == len(seen["vertex_frames"]) and len(seen["vertex_ptr"]) == n_vertices + 1
+    assert set(np.unique(seen["vertex_frames"])) <= set(range(14))
+
+
+def test_export_glb_has_label_nodes_y_up_and_metres(fused_ws, tmp_path, capsys):
+    import trimesh
+
+    out = tmp_path / "map.glb"
+    assert main(["--workspace", str(fused_ws), "export", "s", "v1", "--format", "glb", "--out", str(out)]) == 0
+    scene = trimesh.load(out)
+    names = set(scene.geometry)
+    assert "floor" in names and names <= {"floor", "wall", "obstacle", "other"}
+    floor = scene.geometry["floor"]
+    assert np.median(np.abs(floor.vertices[:, 1])) < 0.01  # the floor (z = 0) is y = 0 in glTF
+    assert np.median(floor.vertex_normals[:, 1]) > 0.9  # and faces +Y
+    extent = scene.bounds[1] - scene.bounds[0]
+    assert 1.0 < extent.max() < 30  # metres: 14 frames, 0.29 m apart, in a corridor
+    assert scene.metadata["site"] == "s" and scene.metadata["version"] == "v1"
+    sidecar = json.loads((tmp_path / "map.json").read_text())
+    assert len(sidecar["frames"]) == 14 and "Y up" in sidecar["coordinate_frame"]
+    # A camera in the sidecar is at the robot's height: y = 0.3 in glTF's frame.
+    assert sidecar["frames"][0]["world_from_cam"][1][3] == pytest.approx(0.3, abs=0.03)
+    # Never overwritten unless asked.
+    assert main(["--workspace", str(fused_ws), "export", "s", "v1", "--format", "glb", "--out", str(out)]) == 2
+    assert "already exists" in capsys.readouterr().err
+    assert main(["--workspace", str(fused_ws), "export", "s", "v1", "--format", "glb", "--out", str(out),
+                 "--force", "--labels", "floor"]) == 0
+    assert set(trimesh.load(out).geometry) == {"floor"}
+
+
+def test_export_ply_has_the_label_field(fused_ws, tmp_path):
+    import open3d as o3d
+    from plyfile import PlyData
+
+    files = export_map(Workspace(fused_ws), "s", "v1", "ply", tmp_path / "map.ply")
+    assert [f.name for f in files] == ["map.ply", "map.points.ply", "map.json"]
+    mesh = o3d.io.read_triangle_mesh(str(files[0]))
+    assert len(mesh.triangles) > 1000 and mesh.has_vertex_colors()
+    for f in files[:2]:
+        data = PlyData.read(str(f))["vertex"].data
+        assert data["label"].dtype == np.uint8 and set(np.unique(data["label"])) <= {0, 1, 2, 4}
+        assert np.all((data["confidence"] >= 0) & (data["confidence"] <= 1))
+
+
+def test_export_refuses_paths_outside_the_viewer_folder_and_missing_maps(fused_ws, small_drive, tmp_path):
+    root = tmp_path / "exports"
+    with pytest.raises(MapreviewError, match="exports go inside"):
+        export_map(Workspace(fused_ws), "s", "v1", "glb", root / ".." / "escape.glb", root=root)
+    assert not (tmp_path / "escape.glb").exists()
+    assert export_map(Workspace(fused_ws), "s", "v1", "glb", root / "ok.glb", root=root)[0].exists()
+    with pytest.raises(MapreviewError, match="unknown export format"):
+        export_map(Workspace(fused_ws), "s", "v1", "obj", root / "x.obj")
+    with pytest.raises(MapreviewError, match="unknown version|no version|not found"):
+        export_map(Workspace(fused_ws), "s", "v9", "glb", root / "x.glb")

@@ -1,0 +1,66 @@
+"""Dense depth: plane sweep on the demo drive's exact poses, consistency, hole filling, and a
+model's relative depth fitted to SfM points."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from reconstruction.depth import (StereoConfig, consistency, fill_planar, fit_to_points, plane_sweep,
+                                  scale_intrinsics, select_neighbours)
+
+
+def _frame(drive, i):
+    img = cv2.imread(str(drive / f"frame-{i:06d}.color.png"))
+    depth = cv2.imread(str(drive / f"frame-{i:06d}.depth.png"), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000
+    pose = np.linalg.inv(np.loadtxt(drive / f"frame-{i:06d}.pose.txt"))[:3]
+    return cv2.cvtColor(img, cv2.COLOR_BGR2GRAY).astype(np.float32), cv2.cvtColor(img, cv2.COLOR_BGR2RGB), depth, pose
+
+
+def test_plane_sweep_recovers_the_demo_drives_depth(small_drive):
+    drive = small_drive / "v1"
+    K = np.loadtxt(drive / "camera-intrinsics.txt")
+    frames = {i: _frame(drive, i) for i in range(2, 12)}
+    poses = {i: f[3] for i, f in frames.items()}
+    cfg = StereoConfig()
+    i = 6
+    nb = select_neighbours(i, poses, 3.0, cfg)
+    assert nb[:2] == [5, 7] and len(nb) == cfg.neighbours  # nearest first, before and after
+    grey, rgb, truth, pose = frames[i]
+    depth, score = plane_sweep(grey, K, pose, [frames[j][0] for j in nb], [poses[j] for j in nb], 0.4, 10.0, cfg)
+    ok = np.isfinite(depth) & (truth > 0)
+    err = np.abs(depth[ok] - truth[ok]) / truth[ok]
+    assert ok.mean() > 0.5 and np.median(err) < 0.03  # half the pixels, within 3 % (measured: 0.8, 1.7 %)
+    assert np.all(score[np.isfinite(depth)] >= cfg.min_score) and np.all(score[~np.isfinite(depth)] == 0)
+    # Neighbours' true depths agree with the true depth; a depth 10 % off agrees with none.
+    others = [frames[j][2] for j in nb]
+    good = consistency(truth, K, pose, others, [poses[j] for j in nb], 0.02)
+    bad = consistency(truth * 1.1, K, pose, others, [poses[j] for j in nb], 0.02)
+    assert np.median(good[truth > 0]) >= 3 and np.mean(bad[truth > 0] > 0) < 0.05
+    # Holes filled from segment planes land on the true surfaces.
+    holed = depth.copy()
+    holed[::2, ::2] = np.nan
+    filled, conf = fill_planar(holed, np.where(np.isfinite(holed), score, 0), rgb, K, cfg)
+    new = ~np.isfinite(holed) & np.isfinite(filled) & (truth > 0)
+    assert new.sum() > 0.5 * (~np.isfinite(holed)).sum()
+    assert np.median(np.abs(filled[new] - truth[new]) / truth[new]) < 0.03
+    assert np.all(conf[new] <= cfg.fill_confidence)
+
+
+def test_scale_intrinsics_keeps_pixel_centres():
+    K = np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]])
+    half = scale_intrinsics(K, 0.5)
+    assert half[0, 0] == 250 and half[0, 2] == pytest.approx(159.5) and half[1, 2] == pytest.approx(119.5)
+
+
+def test_fit_to_points_recovers_scale_and_shift_despite_outliers():
+    rng = np.random.default_rng(0)
+    truth = rng.uniform(0.5, 6.0, (60, 80)).astype(np.float32)
+    pred = (1.0 / truth - 0.1) / 0.7  # relative inverse depth: 1/z = 0.7 pred + 0.1
+    uv = np.c_[rng.uniform(0, 80, 200), rng.uniform(0, 60, 200)]
+    z = truth[uv[:, 1].astype(int), uv[:, 0].astype(int)].copy()
+    z[:30] *= rng.uniform(1.5, 3.0, 30)  # SfM outliers
+    depth = fit_to_points(pred, uv, z, inverse=True)
+    assert np.nanmedian(np.abs(depth - truth) / truth) < 0.01
+    assert fit_to_points(pred, uv[:5], z[:5], inverse=True) is None  # too few points

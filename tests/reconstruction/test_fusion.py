@@ -1,0 +1,106 @@
+"""TSDF fusion and label fusion on a synthetic room rendered by ray casting (exact depth)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from perception.labels import Label
+from reconstruction.fusion import FusionConfig, FusionFrame, fuse_labels, integrate, refine_labels, voxel_size
+
+K = np.array([[120.0, 0, 80], [0, 120.0, 60], [0, 0, 1]])
+W, H = 160, 120
+
+
+def _room_depth(pose: np.ndarray, box: tuple[float, float, float, float]) -> tuple[np.ndarray, np.ndarray]:
+    """Depth and labels of a 4 x 6 x 2.5 m room (floor z = 0, walls at x = 0, 4 and y = -1, 5)
+    with a 0.4 m box (x0, x1, y0, y1) on the floor, seen from the camera ``pose``."""
+    v, u = np.indices((H, W), dtype=np.float64)
+    rays_cam = np.stack([(u + 0.5 - K[0, 2]) / K[0, 0], (v + 0.5 - K[1, 2]) / K[1, 1], np.ones((H, W))], -1)
+    R, t = pose[:, :3], pose[:, 3]
+    centre = -R.T @ t
+    rays = rays_cam @ R  # world directions (rows: R^T d)
+    best = np.full((H, W), np.inf)
+    label = np.zeros((H, W), np.uint8)
+
+    def hit(axis, value, lab, lo, hi):
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = (value - centre[axis]) / rays[..., axis]
+        p = centre + s[..., None] * rays
+        inside = (s > 0) & np.all((p >= lo - 1e-9) & (p <= hi + 1e-9), axis=-1) & (s < best)
+        best[inside], label[inside] = s[inside], lab
+
+    room_lo, room_hi = np.array([0, -1, 0]), np.array([4, 5, 2.5])
+    hit(2, 0.0, Label.FLOOR, room_lo, room_hi)
+    for axis, value in ((0, 0.0), (0, 4.0), (1, -1.0), (1, 5.0)):
+        hit(axis, value, Label.WALL, room_lo, room_hi)
+    x0, x1, y0, y1 = box
+    lo, hi = np.array([x0, y0, 0]), np.array([x1, y1, 0.4])
+    for axis, value in ((0, x0), (0, x1), (1, y0), (1, y1), (2, 0.4)):
+        hit(axis, value, Label.OBSTACLE, lo, hi)
+    depth = (best * rays_cam[..., 2]).astype(np.float32)  # ray parameter -> depth along z
+    depth[~np.isfinite(best)] = np.nan
+    return depth, label
+
+
+def _pose(x: float, y: float, yaw_deg: float, z: float = 1.0) -> np.ndarray:
+    """cam_from_world of a level camera at (x, y, z) looking along yaw (0: +y)."""
+    a = np.radians(yaw_deg)
+    forward = np.array([np.sin(a), np.cos(a), 0.0])
+    right = np.array([np.cos(a), -np.sin(a), 0.0])
+    R = np.stack([right, [0, 0, -1.0], forward])
+    return np.c_[R, -R @ np.array([x, y, z])]
+
+
+@pytest.fixture(scope="module")
+def room():
+    box = (1.6, 2.4, 2.6, 3.4)
+    frames = []
+    for i, (x, y, yaw) in enumerate([(2, 0, 0), (1.5, 0.3, 15), (2.5, 0.6, -15), (2, 1.0, 30), (2, 1.2, -30),
+                                     (1.2, 0.0, 40), (2.8, 0.0, -40), (2, -0.5, 0)]):
+        pose = _pose(x, y, yaw)
+        depth, labels = _room_depth(pose, box)
+        color = np.dstack([labels * 40, labels * 20 + 60, np.full_like(labels, 128)]).astype(np.uint8)
+        frames.append(FusionFrame(i, depth, color, K, pose, labels, np.ones((H, W), np.float32)))
+    return frames
+
+
+def test_tsdf_fusion_puts_the_surfaces_where_they_are(room):
+    cfg = FusionConfig()
+    median = float(np.nanmedian(np.stack([f.depth for f in room])))
+    voxel = voxel_size(median, cfg)
+    assert voxel == pytest.approx(median / cfg.depth_per_voxel) and 0.015 < voxel < 0.03  # 3.4 m / 150
+    fused = integrate(room, voxel, cfg)
+    v = fused.vertices
+    assert len(v) > 10000 and len(fused.faces) > 10000 and len(fused.points) > 10000 and fused.frames == len(room)
+    # Every vertex lies on a room surface or on the box: distance to the nearest of them.
+    d_room = np.min(np.abs(np.c_[v[:, 2], v[:, 0], 4 - v[:, 0], v[:, 1] + 1, 5 - v[:, 1]]), axis=1)
+    on_box = (v[:, 0] > 1.55) & (v[:, 0] < 2.45) & (v[:, 1] > 2.55) & (v[:, 1] < 3.45) & (v[:, 2] < 0.45)
+    assert np.median(d_room[~on_box]) < 0.3 * voxel and np.percentile(d_room[~on_box], 95) < voxel
+    assert on_box.sum() > 500
+    assert set(fused.seconds) == {"integrate", "extract"}
+
+
+def test_label_fusion_votes_and_remembers_the_frames(room):
+    fused = integrate(room, 0.015, FusionConfig())
+    lf = fuse_labels(fused.vertices, room)
+    v = fused.vertices
+    floor = np.abs(v[:, 2]) < 0.005
+    wall = (np.abs(v[:, 1] - 5) < 0.005) & (v[:, 2] > 0.1)
+    box_top = (np.abs(v[:, 2] - 0.4) < 0.005) & (v[:, 0] > 1.7) & (v[:, 0] < 2.3) & (v[:, 1] > 2.7) & (v[:, 1] < 3.3)
+    assert np.mean(lf.labels[floor] == Label.FLOOR) > 0.95 and np.mean(lf.labels[wall] == Label.WALL) > 0.95
+    assert np.mean(lf.labels[box_top] == Label.OBSTACLE) > 0.95
+    assert np.all(lf.confidence >= 0) and np.all(lf.confidence <= 1)
+    # The back wall straight ahead was seen by most frames; each frame list is sorted and valid.
+    k = int(np.flatnonzero(wall)[0])
+    frames = lf.frames_of(k)
+    assert len(frames) >= 4 and np.all(np.diff(frames) > 0) and set(frames) <= set(range(len(room)))
+    assert lf.frame_ptr[-1] == len(lf.frame_idx)
+
+    # Without perception's wall votes, geometry finds the walls, floor and box.
+    no_walls = [FusionFrame(f.idx, f.depth, f.color, f.K, f.cam_from_world,
+                            np.where(f.labels == Label.WALL, Label.OTHER, f.labels).astype(np.uint8)) for f in room]
+    refined = refine_labels(v, fused.vertex_normals, fuse_labels(v, no_walls))
+    assert np.mean(refined.labels[wall] == Label.WALL) > 0.9
+    assert np.mean(refined.labels[floor] == Label.FLOOR) > 0.95
+    assert np.mean(refined.labels[box_top] == Label.OBSTACLE) > 0.95
