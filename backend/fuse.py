@@ -2,8 +2,8 @@
 
 Writes ``VERSION/map-XXXXXXXX/`` (a new folder per run, the old one removed after the commit):
 ``mesh.ply`` and ``points.ply`` (:mod:`backend.plyio`: colour, normal, ``label`` and
-``confidence`` per vertex / point) and ``seen.npz`` (which frames saw each vertex and point,
-CSR: ``vertex_ptr``, ``vertex_frames``, ``point_ptr``, ``point_frames``), and one ``maps`` row.
+``confidence`` per vertex; the cloud is the mesh's vertices, row for row) and ``seen.npz``
+(which frames saw each vertex / point, CSR: ``frames[ptr[i]:ptr[i + 1]]``), and one ``maps`` row.
 Labels: perception's label maps (``perceive``) vote, weighted by the depth's confidence, and
 the map's geometry decides walls, ceiling and what stands on the floor
 (:func:`reconstruction.fusion.refine_labels`).
@@ -101,7 +101,7 @@ def run(ctx: StageContext) -> dict:
         ctx.note(f"{len(frames) - labelled} of {len(frames)} frames have no perception labels (run perceive)")
     median = float(np.nanmedian(np.concatenate([f.depth[np.isfinite(f.depth)] for f in frames])))
     voxel = voxel_size(median, cfg.fusion)
-    bar = ctx.progress(3, "fuse")
+    bar = ctx.progress(2, "fuse")
     try:
         bar.set_description(f"{ctx.site}/{ctx.version} fuse: TSDF")
         try:
@@ -111,11 +111,8 @@ def run(ctx: StageContext) -> dict:
         bar.update()
         bar.set_description(f"{ctx.site}/{ctx.version} fuse: labels")
         t0 = time.perf_counter()
-        mesh_labels = refine_labels(fused.vertices, fused.vertex_normals,
-                                    fuse_labels(fused.vertices, frames, cfg.fusion), cfg.structure)
-        bar.update()
-        point_labels = refine_labels(fused.points, fused.point_normals,
-                                     fuse_labels(fused.points, frames, cfg.fusion), cfg.structure)
+        labels = refine_labels(fused.vertices, fused.vertex_normals, fuse_labels(fused.vertices, frames, cfg.fusion),
+                               cfg.structure)
         bar.update()
         label_seconds = time.perf_counter() - t0
     finally:
@@ -125,19 +122,17 @@ def run(ctx: StageContext) -> dict:
     out = ctx.version_dir / folder
     out.mkdir(parents=True)
     try:
-        write_ply(out / "mesh.ply", fused.vertices, fused.vertex_colors, fused.vertex_normals, mesh_labels.labels,
-                  mesh_labels.confidence, fused.faces)
-        write_ply(out / "points.ply", fused.points, fused.point_colors, fused.point_normals, point_labels.labels,
-                  point_labels.confidence)
-        np.savez_compressed(out / "seen.npz", vertex_ptr=mesh_labels.frame_ptr, vertex_frames=mesh_labels.frame_idx,
-                            point_ptr=point_labels.frame_ptr, point_frames=point_labels.frame_idx)
+        attributes = (fused.vertices, fused.vertex_colors, fused.vertex_normals, labels.labels, labels.confidence)
+        write_ply(out / "mesh.ply", *attributes, fused.faces)
+        write_ply(out / "points.ply", *attributes)
+        np.savez_compressed(out / "seen.npz", ptr=labels.frame_ptr, frames=labels.frame_idx)
     except BaseException:
         shutil.rmtree(out, ignore_errors=True)
         raise
-    counts = {Label(int(k)).name.lower(): int(v) for k, v in zip(*np.unique(mesh_labels.labels, return_counts=True))}
+    counts = {Label(int(k)).name.lower(): int(v) for k, v in zip(*np.unique(labels.labels, return_counts=True))}
     n = len(frames)
     summary = {"frames": n, "voxel_m": voxel, "trunc_m": fused.trunc_m, "median_depth_m": median,
-               "vertices": len(fused.vertices), "faces": len(fused.faces), "points": len(fused.points),
+               "vertices": len(fused.vertices), "faces": len(fused.faces), "points": len(fused.vertices),
                "labels": counts, "ms_per_frame_integrate": 1000 * fused.seconds["integrate"] / n,
                "seconds_extract": fused.seconds["extract"], "seconds_labels": label_seconds,
                "labelled_frames": labelled}
@@ -145,7 +140,7 @@ def run(ctx: StageContext) -> dict:
     def write(con: duckdb.DuckDBPyConnection, run_id: int) -> None:
         con.execute("DELETE FROM maps WHERE version_id = ?", [vid])
         con.execute("INSERT INTO maps VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                    [vid, run_id, voxel, fused.trunc_m, n, len(fused.vertices), len(fused.faces), len(fused.points),
+                    [vid, run_id, voxel, fused.trunc_m, n, len(fused.vertices), len(fused.faces), len(fused.vertices),
                      f"{folder}/mesh.ply", f"{folder}/points.ply", f"{folder}/seen.npz", json.dumps(counts),
                      json.dumps(summary)])
 

@@ -169,8 +169,8 @@ MIGRATIONS += (
             faces INTEGER NOT NULL,
             points INTEGER NOT NULL,
             mesh_path VARCHAR NOT NULL,       -- PLY with label and confidence per vertex
-            cloud_path VARCHAR NOT NULL,      -- PLY with label and confidence per point
-            seen_path VARCHAR NOT NULL,       -- npz: the frames that saw each vertex / point (CSR)
+            cloud_path VARCHAR NOT NULL,      -- PLY with label and confidence per point (the mesh's vertices)
+            seen_path VARCHAR NOT NULL,       -- npz: the frames that saw each vertex / point (CSR ptr, frames)
             labels JSON NOT NULL,             -- label name -> vertex count
             summary JSON NOT NULL             -- timings and settings
         )""",

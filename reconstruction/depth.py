@@ -18,7 +18,6 @@ depths, and (:func:`consistency`) when neighbours' depth maps agree with it geom
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass
 
 import cv2
@@ -39,7 +38,7 @@ class StereoConfig:
     window: int = 7  #: ZNCC window side (pixels)
     best_of: int = 2  #: average the best this many neighbours' scores per plane
     min_score: float = 0.5  #: smallest ZNCC of the winning plane
-    #: The winning score must beat the median score over all planes by this much (a flat cost
+    #: The winning score must beat the mean score over all planes by this much (a flat cost
     #: curve, as near the epipole of a forward motion or on blank walls, says nothing).
     min_margin: float = 0.25
     min_texture: float = 2.0  #: smallest grey-level standard deviation in the window
@@ -136,9 +135,15 @@ def _sweep(ref: np.ndarray, mu_r: np.ndarray, var_r: np.ndarray, K: np.ndarray, 
             var_w = _box(warped * warped, k) - mu_w * mu_w
             cov = _box(ref * warped, k) - mu_r * mu_w
             scores[o] = np.where(seen, cov / np.sqrt(np.maximum(var_r * var_w, 1e-6)), np.nan)
-        # The best ``need`` neighbours that see the pixel (NaN sorts last: negate, then sort).
-        top = -np.sort(-scores, axis=0)[:need] if len(others) > need else scores
-        cost[p] = top.mean(axis=0)
+        # Mean of the best ``need`` neighbours that see the pixel (NaN where fewer do), by
+        # repeated max: a sort along the neighbours took a third of the sweep.
+        filled = np.where(np.isnan(scores), -np.inf, scores)
+        total = np.zeros((h, w), np.float32)
+        for _ in range(need):
+            best = filled.argmax(axis=0)[None]
+            total += np.take_along_axis(filled, best, 0)[0]
+            np.put_along_axis(filled, best, -np.inf, 0)
+        cost[p] = np.where(np.isfinite(total), total / need, np.nan)
     return cost
 
 
@@ -191,9 +196,8 @@ def plane_sweep(ref: np.ndarray, K: np.ndarray, ref_pose: np.ndarray, others: li
     fronto = _sweep(ref, mu_r, var_r, K, others, rel, np.array([0.0, 0.0, 1.0]), 1.0 / inv, cfg)
     best, q, interior = _winner(fronto, inv)
     depth = 1.0 / q
-    with warnings.catch_warnings():  # pixels no neighbour sees: NaN, as they should be
-        warnings.simplefilter("ignore", RuntimeWarning)
-        median = np.nanmedian(fronto, axis=0)
+    seen = np.isfinite(fronto)
+    mean = np.where(seen, fronto, 0).sum(axis=0) / np.maximum(seen.sum(axis=0), 1)
 
     up_cam = R_r[:, 2]  # world z in the reference camera's axes
     height = float(-(R_r.T @ t_r)[2])  # camera height above the floor
@@ -210,7 +214,7 @@ def plane_sweep(ref: np.ndarray, K: np.ndarray, ref_pose: np.ndarray, others: li
         best = np.where(take, f_best, best)
         depth = np.where(take, f_depth, depth)
         interior = interior | take
-    ok = ((var_r >= cfg.min_texture ** 2) & (best >= cfg.min_score) & (best - median >= cfg.min_margin)
+    ok = ((var_r >= cfg.min_texture ** 2) & (best >= cfg.min_score) & (best - mean >= cfg.min_margin)
           & interior & np.isfinite(depth))
     return (np.where(ok, depth, np.nan).astype(np.float32), np.where(ok, best, 0.0).astype(np.float32))
 

@@ -2,7 +2,9 @@
 
 Geometry: open3d's tensor ``VoxelBlockGrid`` (the legacy ``ScalableTSDFVolume`` returns an
 empty volume in open3d 0.20) integrates colour + depth frames; the mesh comes out by marching
-cubes and the point cloud as the zero crossings. All coordinates are world frame, metres, Z up.
+cubes, and its vertices are the point cloud (the same zero crossings open3d's
+``extract_point_cloud`` returns: one extraction and one labelling serve both). All coordinates
+are world frame, metres, Z up.
 
 **Voxel size from the scene scale**: the median depth of the frames over
 :attr:`FusionConfig.depth_per_voxel` (a 2 m median depth gives 1.3 cm voxels), clipped to
@@ -69,7 +71,8 @@ class FusionFrame:
 
 @dataclass
 class FusedMap:
-    """A fused, labelled map. Vertex and point arrays share their row order per geometry."""
+    """A fused map: the TSDF's surface as a triangle mesh. Its vertices (the zero crossings of
+    the TSDF on voxel edges) are also the map's point cloud."""
 
     voxel_m: float
     trunc_m: float
@@ -77,9 +80,6 @@ class FusedMap:
     faces: np.ndarray  #: (F, 3) int32
     vertex_colors: np.ndarray  #: (V, 3) uint8
     vertex_normals: np.ndarray  #: (V, 3) float32
-    points: np.ndarray  #: (P, 3) float32 world metres
-    point_colors: np.ndarray  #: (P, 3) uint8
-    point_normals: np.ndarray  #: (P, 3) float32
     frames: int  #: frames integrated
     seconds: dict[str, float]  #: "integrate" (all frames) and "extract"
 
@@ -113,7 +113,7 @@ def _extrinsic(cam_from_world: np.ndarray) -> np.ndarray:
 
 
 def integrate(frames: Iterable[FusionFrame], voxel_m: float, cfg: FusionConfig = FusionConfig()) -> FusedMap:
-    """TSDF-fuse the frames into a mesh and a point cloud (world frame, metres).
+    """TSDF-fuse the frames into a mesh (world frame, metres).
 
     Raises:
         ValueError: when nothing could be fused (no valid depth in any frame).
@@ -146,18 +146,14 @@ def integrate(frames: Iterable[FusionFrame], voxel_m: float, cfg: FusionConfig =
     clock = time.perf_counter()
     mesh = vbg.extract_triangle_mesh(weight_threshold=cfg.weight_threshold).to_legacy()
     mesh.compute_vertex_normals()
-    pcd = vbg.extract_point_cloud(weight_threshold=cfg.weight_threshold).to_legacy()
-    if not pcd.has_normals():
-        pcd.estimate_normals()
 
     def rgb(c: np.ndarray) -> np.ndarray:
         return (np.clip(c, 0, 1) * 255 + 0.5).astype(np.uint8) if len(c) else np.zeros((0, 3), np.uint8)
 
     return FusedMap(voxel_m, voxel_m * trunc_mult,
                     np.asarray(mesh.vertices, np.float32), np.asarray(mesh.triangles, np.int32),
-                    rgb(np.asarray(mesh.vertex_colors)), np.asarray(mesh.vertex_normals, np.float32),
-                    np.asarray(pcd.points, np.float32), rgb(np.asarray(pcd.colors)),
-                    np.asarray(pcd.normals, np.float32), n, seconds | {"extract": time.perf_counter() - clock})
+                    rgb(np.asarray(mesh.vertex_colors)), np.asarray(mesh.vertex_normals, np.float32), n,
+                    seconds | {"extract": time.perf_counter() - clock})
 
 
 def fuse_labels(positions: np.ndarray, frames: Iterable[FusionFrame], cfg: FusionConfig = FusionConfig()
@@ -194,7 +190,9 @@ def fuse_labels(positions: np.ndarray, frames: Iterable[FusionFrame], cfg: Fusio
         if f.labels is not None:
             lab = f.labels[uv[rows, 1], uv[rows, 0]]
             wgt = f.confidence[uv[rows, 1], uv[rows, 0]] if f.confidence is not None else np.ones(len(rows))
-            np.add.at(votes, (rows, lab.astype(np.int64)), wgt.astype(np.float32))
+            flat = rows * len(Label) + lab.astype(np.int64)  # bincount: np.add.at is 10x slower
+            votes += np.bincount(flat, wgt.astype(np.float64), n * len(Label)).reshape(n, len(Label)).astype(
+                np.float32)
     # Fold the perception labels into the map's four.
     folded = np.zeros((n, len(MAP_LABELS)), np.float32)
     for lab, target in _TO_MAP.items():
@@ -208,7 +206,7 @@ def fuse_labels(positions: np.ndarray, frames: Iterable[FusionFrame], cfg: Fusio
     frm = np.concatenate(seen_frames) if seen_frames else np.zeros(0, np.int32)
     order = np.lexsort((frm, rows))
     ptr = np.zeros(n + 1, np.int64)
-    np.add.at(ptr, rows + 1, 1)
+    ptr[1:] = np.bincount(rows, minlength=n)
     return LabelFusion(labels, confidence, np.cumsum(ptr), frm[order], folded)
 
 
@@ -216,8 +214,8 @@ def fuse_labels(positions: np.ndarray, frames: Iterable[FusionFrame], cfg: Fusio
 class StructureConfig:
     """Geometric label rules of :func:`refine_labels` (world Z up, floor at z = 0, metres)."""
 
-    floor_band_m: float = 0.03  #: a floor point lies within this height of z = 0 ...
-    floor_normal_z: float = 0.8  #: ... and faces up (normal z above this)
+    floor_band_m: float = 0.03  #: a floor point lies below this height (z = 0 is the floor)
+    floor_vote_band_m: float = 0.1  #: where perception's votes say floor, within this height of z = 0
     wall_normal_z: float = 0.3  #: wall candidates face sideways (|normal z| below this)
     wall_cell_m: float = 0.15  #: floor cells for the wall test
     wall_min_top_m: float = 2.0  #: a wall's cell has surface up to this height (objects end lower)
@@ -233,11 +231,12 @@ def refine_labels(positions: np.ndarray, normals: np.ndarray, fused: LabelFusion
 
     Perception labels floor and the obstacles in the driving path; it says nothing of walls,
     and a frame sees most objects only off its path. The aligned map knows more: the floor is
-    z = 0; walls face sideways where the surface above the same floor cell reaches wall height;
-    the ceiling faces down from above; anything else standing below ``obstacle_max_z_m`` is an
-    obstacle (a picture on a wall is part of the wall). In that order of precedence; perception's obstacle votes
-    win over "other". Confidence: the final label's share of the frames' votes, at least
-    ``rule_confidence`` where a rule gave the label.
+    z = 0 (what lies below ``floor_band_m``, or is voted floor below ``floor_vote_band_m``);
+    walls face sideways where the surface above the same floor cell reaches wall height; the
+    ceiling faces down from above; anything else standing below ``obstacle_max_z_m`` is an
+    obstacle (a picture on a wall is part of the wall). Walls take precedence, then the floor,
+    the ceiling, perception's obstacle votes, and what stands on the floor. Confidence: the final
+    label's share of the frames' votes, at least ``rule_confidence`` where a rule gave the label.
 
     Args:
         positions: (N, 3), normals: (N, 3) world frame.
@@ -246,11 +245,13 @@ def refine_labels(positions: np.ndarray, normals: np.ndarray, fused: LabelFusion
     by_rule = np.zeros(len(labels), bool)
     nz = normals[:, 2]
     z = positions[:, 2]
-    floor = (np.abs(z) <= cfg.floor_band_m) & (nz >= cfg.floor_normal_z)
+    # Within the band of the floor plane (sideways-facing there only where it is a wall's foot),
+    # or below it (in an aligned map only floor noise lies there).
+    floor = z <= cfg.floor_band_m
     ceiling = (nz <= cfg.ceiling_normal_z) & (z >= cfg.ceiling_min_z_m)
     # Walls: sideways-facing surface in a floor cell whose surface reaches wall height. Objects
     # end lower; a wall is seen to its top from farther back along the drive.
-    side = (np.abs(nz) < cfg.wall_normal_z) & ~floor & ~ceiling
+    side = (np.abs(nz) < cfg.wall_normal_z) & (z > cfg.floor_band_m) & ~ceiling
     cell = np.floor(positions[:, :2] / cfg.wall_cell_m).astype(np.int64)
     _, col = np.unique(cell, axis=0, return_inverse=True)
     col = col.ravel()
@@ -258,10 +259,11 @@ def refine_labels(positions: np.ndarray, normals: np.ndarray, fused: LabelFusion
     np.maximum.at(top, col[~ceiling], z[~ceiling])
     wall = side & (top[col] >= cfg.wall_min_top_m)
     perceived_obstacle = labels == Label.OBSTACLE
+    perceived_floor = (labels == Label.FLOOR) & (np.abs(z) <= cfg.floor_vote_band_m)
     labels[:] = Label.OTHER
     standing = (z > cfg.floor_band_m) & (z < cfg.obstacle_max_z_m) & ~ceiling
     for mask, lab in ((standing, Label.OBSTACLE), (perceived_obstacle, Label.OBSTACLE), (ceiling, Label.OTHER),
-                      (wall, Label.WALL), (floor, Label.FLOOR)):
+                      (perceived_floor, Label.FLOOR), (floor, Label.FLOOR), (wall, Label.WALL)):
         labels[mask] = lab  # later rules take precedence
         by_rule |= mask
     share = _vote_share(fused, labels)

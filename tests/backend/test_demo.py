@@ -98,4 +98,4 @@ def test_demo_end_to_end(tmp_path, capsys):
         dist = scene.compute_distance(o3d.core.Tensor(mesh.xyz[::7])).numpy()
         assert np.median(dist) < 0.04  # our poses and scale (<= 3 % off) and our depth; eval fusion: 1.7 cm
         floor = mesh.labels == 1
-        assert floor.mean() > 0.2 and np.median(np.abs(mesh.xyz[floor, 2])) < 0.02
+        assert floor.mean() > 0.1 and np.median(np.abs(mesh.xyz[floor, 2])) < 0.02

@@ -46,14 +46,15 @@ def test_depth_and_fuse_stages_store_the_map(fused_ws):
     mesh = o3d.io.read_triangle_mesh(str(vdir / mesh_path))
     assert len(mesh.vertices) == n_vertices and len(mesh.triangles) == n_faces
     ply = PlyData.read(str(vdir / cloud_path))
-    assert len(ply["vertex"]) == n_points and {"label", "confidence"} <= set(ply["vertex"].data.dtype.names)
+    assert len(ply["vertex"]) == n_points == n_vertices  # the cloud is the mesh's vertices
+    assert {"label", "confidence"} <= set(ply["vertex"].data.dtype.names)
     # The floor is at z = 0 and labelled so.
     v = ply["vertex"].data
     floor = v["label"] == 1
     assert json.loads(labels)["floor"] > 0 and np.median(np.abs(v["z"][floor])) < 0.01
     seen = np.load(vdir / seen_path)
-    assert seen["vertex_ptr"][-1] == len(seen["vertex_frames"]) and len(seen["vertex_ptr"]) == n_vertices + 1
-    assert set(np.unique(seen["vertex_frames"])) <= set(range(14))
+    assert seen["ptr"][-1] == len(seen["frames"]) and len(seen["ptr"]) == n_vertices + 1
+    assert set(np.unique(seen["frames"])) <= set(range(14)) and np.all(np.diff(seen["ptr"]) >= 0)
 
 
 def test_export_glb_has_label_nodes_y_up_and_metres(fused_ws, tmp_path, capsys):

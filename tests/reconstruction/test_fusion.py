@@ -72,7 +72,7 @@ def test_tsdf_fusion_puts_the_surfaces_where_they_are(room):
     assert voxel == pytest.approx(median / cfg.depth_per_voxel) and 0.015 < voxel < 0.03  # 3.4 m / 150
     fused = integrate(room, voxel, cfg)
     v = fused.vertices
-    assert len(v) > 10000 and len(fused.faces) > 10000 and len(fused.points) > 10000 and fused.frames == len(room)
+    assert len(v) > 10000 and len(fused.faces) > 10000 and fused.frames == len(room)
     # Every vertex lies on a room surface or on the box: distance to the nearest of them.
     d_room = np.min(np.abs(np.c_[v[:, 2], v[:, 0], 4 - v[:, 0], v[:, 1] + 1, 5 - v[:, 1]]), axis=1)
     on_box = (v[:, 0] > 1.55) & (v[:, 0] < 2.45) & (v[:, 1] > 2.55) & (v[:, 1] < 3.45) & (v[:, 2] < 0.45)
