@@ -27,10 +27,18 @@ import duckdb
 import numpy as np
 
 from backend.errors import MapreviewError
-from backend.stage import Stage, StageContext, config_dict
+from backend.stage import Stage, StageContext, config_dict, is_current
 from backend.workers import process_map
-from reconstruction.depth import (StereoConfig, consistency, depth_range, fill_planar, fit_to_points, plane_sweep,
-                                  scale_intrinsics, select_neighbours)
+from reconstruction.depth import (
+    StereoConfig,
+    consistency,
+    depth_range,
+    fill_planar,
+    fit_to_points,
+    plane_sweep,
+    scale_intrinsics,
+    select_neighbours,
+)
 from reconstruction.frames import FrameSourceError, decode_image
 from reconstruction.sfm import camera_matrix
 
@@ -166,11 +174,8 @@ def _write(cache: Path, idx: int, depth: np.ndarray, conf: np.ndarray, seconds: 
 
 def is_done(ctx: StageContext) -> bool:
     with ctx.store.reader() as con:
-        last = ctx.store.last_run(con, ctx.site, ctx.version, "depth")
-        pose = ctx.store.last_run(con, ctx.site, ctx.version, "pose")
-    if last is None or pose is None or pose["run_id"] > last["run_id"]:
-        return False
-    return last["config"] == config_dict(ctx.config)
+        posed = ctx.store.last_run(con, ctx.site, ctx.version, "pose") is not None
+    return posed and is_current(ctx, ("pose",))
 
 
 def run(ctx: StageContext) -> dict:

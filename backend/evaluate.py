@@ -39,6 +39,18 @@ class Sequence:
     drive: dict | None  #: drive.json of the demo drive, if any
 
 
+def link_frames(seq: Sequence, work: Path) -> Path:
+    """``work/images/`` with a symlink to each of the sequence's colour frames (after stride and
+    limit): what SfM or ingest reads."""
+    images = work / "images"
+    images.mkdir(parents=True, exist_ok=True)
+    for name in seq.names:
+        link = images / name
+        if not link.exists():
+            link.symlink_to((seq.folder / name).resolve())
+    return images
+
+
 def read_sequence(folder: Path, stride: int = 1, limit: int | None = None) -> Sequence:
     """Read a sequence folder; clear errors for missing files or malformed poses."""
     if not folder.is_dir():
@@ -88,12 +100,7 @@ def eval_poses(folder: Path, cfg: PoseConfig = PoseConfig(), *, stride: int = 1,
         cfg = replace(cfg, align=replace(cfg.align, camera_height_m=seq.drive["config"]["camera_height_m"]))
     with tempfile.TemporaryDirectory() as tmp:
         work = work_dir or Path(tmp)
-        images = work / "images"
-        images.mkdir(parents=True, exist_ok=True)
-        for name in seq.names:
-            link = images / name
-            if not link.exists():
-                link.symlink_to((seq.folder / name).resolve())
+        images = link_frames(seq, work)
         configure_logging(work / "pycolmap.log.")
         t0 = time.perf_counter()
         timestamps = None

@@ -29,14 +29,21 @@ import numpy as np
 
 from backend.depth import DepthConfig
 from backend.errors import MapreviewError
-from backend.evaluate import read_sequence
+from backend.evaluate import link_frames, read_sequence
 from backend.perceive import PerceiveConfig
 from backend.plyio import read_ply
 from backend.pose import PoseConfig
 from backend.workspace import Workspace
 from perception.labels import Label
 from reconstruction.depth import scale_intrinsics
-from reconstruction.fusion import _TO_MAP, MAP_LABELS, FusionConfig, FusionFrame, integrate, voxel_size
+from reconstruction.fusion import (
+    _TO_MAP,
+    MAP_LABELS,
+    FusionConfig,
+    FusionFrame,
+    integrate,
+    voxel_size,
+)
 from reconstruction.pose_metrics import umeyama
 
 SITE, VERSION = "eval", "sequence"
@@ -113,12 +120,7 @@ def eval_fusion(folder: Path, *, stride: int = 1, limit: int | None = None, dept
                    align=replace(pose.align, camera_height_m=height))
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(work_dir or tmp)
-        images = work / "images"
-        images.mkdir(parents=True, exist_ok=True)
-        for name in seq.names:
-            link = images / name
-            if not link.exists():
-                link.symlink_to((seq.folder / name).resolve())
+        images = link_frames(seq, work)
         ws = Workspace(work / "workspace")
         t0 = time.perf_counter()
         ctx = StageContext(ws, SITE, VERSION, "ingest", IngestConfig(source=str(images), fps=0.0))

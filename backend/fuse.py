@@ -15,7 +15,7 @@ import json
 import shutil
 import time
 import uuid
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -25,11 +25,18 @@ import numpy as np
 from backend.depth import read_depth_png
 from backend.errors import MapreviewError
 from backend.plyio import write_ply
-from backend.stage import Stage, StageContext, config_dict
+from backend.stage import Stage, StageContext, is_current
 from perception.labels import Label
-from reconstruction.fusion import (FusionConfig, FusionFrame, StructureConfig, fuse_labels, integrate,
-                                   refine_labels, voxel_size)
 from reconstruction.frames import FrameSourceError, decode_image
+from reconstruction.fusion import (
+    FusionConfig,
+    FusionFrame,
+    StructureConfig,
+    fuse_labels,
+    integrate,
+    refine_labels,
+    voxel_size,
+)
 
 MAP_PREFIX = "map-"
 
@@ -71,12 +78,7 @@ def load_frames(ctx_dir: Path, rows: list[tuple], with_labels: bool) -> tuple[li
 
 
 def is_done(ctx: StageContext) -> bool:
-    with ctx.store.reader() as con:
-        last = ctx.store.last_run(con, ctx.site, ctx.version, "fuse")
-        before = [ctx.store.last_run(con, ctx.site, ctx.version, s) for s in ("depth", "perceive")]
-    if last is None or any(b is not None and b["run_id"] > last["run_id"] for b in before):
-        return False
-    return last["config"] == config_dict(ctx.config)
+    return is_current(ctx, ("depth", "perceive"))
 
 
 def run(ctx: StageContext) -> dict:
@@ -84,6 +86,7 @@ def run(ctx: StageContext) -> dict:
     store = ctx.store
     with store.reader() as con:
         vid = store.require_version(con, ctx.site, ctx.version)
+        rec = con.execute("SELECT alignment FROM reconstructions WHERE version_id = ?", [vid]).fetchone()
         rows = con.execute(
             "SELECT f.idx, f.image_path, f.cam_from_world, d.depth_path, d.confidence_path, d.width, d.height, d.K, "
             "det.artifact FROM frames f JOIN depth_maps d ON d.version_id = f.version_id AND d.frame_idx = f.idx "
@@ -91,6 +94,7 @@ def run(ctx: StageContext) -> dict:
             "AND det.module = 'floor' WHERE f.version_id = ? AND f.registered ORDER BY f.idx", [vid]).fetchall()
     if not rows:
         raise MapreviewError(f"{ctx.site}/{ctx.version} has no depth maps; run the depth stage first")
+    metric = rec is not None and json.loads(rec[0]).get("scale_source") not in (None, "none")
     frames, notes = load_frames(ctx.version_dir, rows, with_labels=True)
     for n in notes:
         ctx.note(n)
@@ -100,18 +104,21 @@ def run(ctx: StageContext) -> dict:
     if labelled < len(frames):
         ctx.note(f"{len(frames) - labelled} of {len(frames)} frames have no perception labels (run perceive)")
     median = float(np.nanmedian(np.concatenate([f.depth[np.isfinite(f.depth)] for f in frames])))
-    voxel = voxel_size(median, cfg.fusion)
+    fusion = cfg.fusion
+    if not metric:  # depths in SfM units: the depth limit follows the scene's own scale
+        fusion = replace(fusion, depth_max_m=fusion.depth_max_median * median)
+    voxel = voxel_size(median, fusion)
     bar = ctx.progress(2, "fuse")
     try:
         bar.set_description(f"{ctx.site}/{ctx.version} fuse: TSDF")
         try:
-            fused = integrate(frames, voxel, cfg.fusion)
+            fused = integrate(frames, voxel, fusion)
         except ValueError as exc:
             raise MapreviewError(f"{ctx.site}/{ctx.version}: {exc}") from None
         bar.update()
         bar.set_description(f"{ctx.site}/{ctx.version} fuse: labels")
         t0 = time.perf_counter()
-        labels = refine_labels(fused.vertices, fused.vertex_normals, fuse_labels(fused.vertices, frames, cfg.fusion),
+        labels = refine_labels(fused.vertices, fused.vertex_normals, fuse_labels(fused.vertices, frames, fusion),
                                cfg.structure)
         bar.update()
         label_seconds = time.perf_counter() - t0
@@ -131,7 +138,8 @@ def run(ctx: StageContext) -> dict:
         raise
     counts = {Label(int(k)).name.lower(): int(v) for k, v in zip(*np.unique(labels.labels, return_counts=True))}
     n = len(frames)
-    summary = {"frames": n, "voxel_m": voxel, "trunc_m": fused.trunc_m, "median_depth_m": median,
+    summary = {"frames": n, "voxel_m": voxel, "trunc_m": fused.trunc_m, "median_depth_m": median, "metric": metric,
+               "depth_max_m": fusion.depth_max_m,
                "vertices": len(fused.vertices), "faces": len(fused.faces), "points": len(fused.vertices),
                "labels": counts, "ms_per_frame_integrate": 1000 * fused.seconds["integrate"] / n,
                "seconds_extract": fused.seconds["extract"], "seconds_labels": label_seconds,

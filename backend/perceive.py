@@ -35,7 +35,7 @@ import numpy as np
 from backend.depth import read_depth_png
 from backend.errors import MapreviewError
 from backend.perception_pool import perceiver, perception_map
-from backend.stage import Stage, StageContext, config_dict
+from backend.stage import Stage, StageContext, config_dict, is_current
 from perception.depth import SceneHint
 from perception.image import PerceptionError
 from perception.overlay import draw_overlay
@@ -81,7 +81,7 @@ def _drive_geometry(idx: int, poses: dict[int, np.ndarray], model: str, params: 
         seen: every observation of the version (columns frame_idx, u, v, x, y, z), ordered by frame.
     """
     K = camera_matrix(model, params)
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    fy, cy = K[1, 1], K[1, 2]
     T = poses[idx]
     hint: dict = {"horizon_v": horizon_row(T, fy, cy), "focal_px": float(fy)}
     centre_z = float(-(T[:, :3].T @ T[:, 3])[2])  # the camera's height above the floor (z = 0)
@@ -123,12 +123,7 @@ def _key(cfg: PerceiveConfig, depth_run: int | None) -> str:
 
 
 def is_done(ctx: StageContext) -> bool:
-    with ctx.store.reader() as con:
-        last = ctx.store.last_run(con, ctx.site, ctx.version, "perceive")
-        before = [ctx.store.last_run(con, ctx.site, ctx.version, s) for s in ("ingest", "pose", "depth")]
-    if last is None or any(b is not None and b["run_id"] > last["run_id"] for b in before):
-        return False
-    return last["config"] == config_dict(ctx.config)
+    return is_current(ctx, ("ingest", "pose", "depth"))
 
 
 def _perceive_frame(job: dict) -> dict:

@@ -9,7 +9,7 @@ from collections.abc import Callable, Iterator
 from typing import Any
 
 from backend.workers import process_map
-from perception.pipeline import PerceptionConfig, Perceiver
+from perception.pipeline import Perceiver, PerceptionConfig
 
 _perceiver: Perceiver | None = None
 

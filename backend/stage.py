@@ -107,6 +107,17 @@ class Stage:
     is_done: Callable[[StageContext], bool]
 
 
+def is_current(ctx: StageContext, upstream: tuple[str, ...]) -> bool:
+    """The usual ``is_done``: this stage's last run used this config and is newer than the last
+    run of every ``upstream`` stage (whose results it used)."""
+    with ctx.store.reader() as con:
+        last = ctx.store.last_run(con, ctx.site, ctx.version, ctx.stage)
+        before = [ctx.store.last_run(con, ctx.site, ctx.version, s) for s in upstream]
+    if last is None or any(b is not None and b["run_id"] > last["run_id"] for b in before):
+        return False
+    return last["config"] == config_dict(ctx.config)
+
+
 def run_stage(ctx: StageContext, stage: Stage) -> dict | None:
     """Run one stage unless it is done (or forced). Returns its summary, None when skipped.
 

@@ -21,9 +21,21 @@ import cv2
 import numpy as np
 
 from backend.evaluate import read_sequence
-from reconstruction.depth import (StereoConfig, consistency, fill_planar, plane_sweep, scale_intrinsics,
-                                  select_neighbours)
-from reconstruction.fusion import FusionConfig, FusionFrame, fuse_labels, integrate, voxel_size
+from reconstruction.depth import (
+    StereoConfig,
+    consistency,
+    fill_planar,
+    plane_sweep,
+    scale_intrinsics,
+    select_neighbours,
+)
+from reconstruction.fusion import (
+    FusionConfig,
+    FusionFrame,
+    fuse_labels,
+    integrate,
+    voxel_size,
+)
 
 
 def main() -> None:

@@ -48,7 +48,9 @@ class FusionConfig:
     #: Truncation in voxels: stereo depth errs by ~1.5 % (6 cm at 4 m); a band narrower than
     #: that drops far surfaces (demo completeness 71 % at 4 voxels, 87 % at 10).
     trunc_voxels: float = 10.0
-    depth_max_m: float = 8.0  #: depths beyond this are not integrated
+    depth_max_m: float = 8.0  #: depths beyond this are not integrated (metric maps)
+    #: Without a metric scale, depths beyond this many times the median depth are not integrated.
+    depth_max_median: float = 4.0
     #: A surface needs this much integrated weight (about: frames that saw it) to be extracted;
     #: above 1, one frame's stray depth does not make a surface.
     weight_threshold: float = 1.5
@@ -130,9 +132,9 @@ def integrate(frames: Iterable[FusionFrame], voxel_m: float, cfg: FusionConfig =
     n = 0
     clock = time.perf_counter()
     for f in frames:
-        d = np.where(np.isfinite(f.depth) & (f.depth > 0), f.depth, 0).astype(np.float32)
+        d = np.where(np.isfinite(f.depth) & (f.depth > 0) & (f.depth <= depth_max), f.depth, 0).astype(np.float32)
         if not d.any():
-            continue
+            continue  # open3d aborts on a frame that touches no block
         depth = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(d)))
         color = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(f.color.astype(np.float32) / 255.0)))
         K = o3c.Tensor(np.asarray(f.K, np.float64))

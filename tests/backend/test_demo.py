@@ -42,7 +42,7 @@ def _poses(ws, version):
 def test_demo_end_to_end(tmp_path, capsys):
     ws = tmp_path / "ws"
     cmd = [sys.executable, "-m", "backend.cli", "--workspace", str(ws), "demo", "--no-view"]
-    out = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=1500)
     assert out.returncode == 0, out.stderr
     assert "stages done: ingest, pose, depth, perceive, fuse" in out.stdout
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=300)

@@ -7,8 +7,15 @@ import cv2
 import numpy as np
 import pytest
 
-from reconstruction.depth import (StereoConfig, consistency, fill_planar, fit_to_points, plane_sweep,
-                                  scale_intrinsics, select_neighbours)
+from reconstruction.depth import (
+    StereoConfig,
+    consistency,
+    fill_planar,
+    fit_to_points,
+    plane_sweep,
+    scale_intrinsics,
+    select_neighbours,
+)
 
 
 def _frame(drive, i):

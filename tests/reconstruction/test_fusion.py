@@ -6,7 +6,14 @@ import numpy as np
 import pytest
 
 from perception.labels import Label
-from reconstruction.fusion import FusionConfig, FusionFrame, fuse_labels, integrate, refine_labels, voxel_size
+from reconstruction.fusion import (
+    FusionConfig,
+    FusionFrame,
+    fuse_labels,
+    integrate,
+    refine_labels,
+    voxel_size,
+)
 
 K = np.array([[120.0, 0, 80], [0, 120.0, 60], [0, 0, 1]])
 W, H = 160, 120
