@@ -5,7 +5,8 @@ the neighbouring posed frames, checked for consistency between neighbours, holes
 image segments' planes; ``depth-anything-v2``: the ONNX model's relative inverse depth fitted
 (scale and shift, robustly) to the SfM points each frame saw.
 
-Files: ``VERSION/depth/maps-XXXXXXXX/frame-N.depth.png`` (uint16 millimetres, 0 = unknown) and
+Files: ``VERSION/depth/maps-XXXXXXXX/frame-N.depth.png`` (uint16 millimetres, 0 = unknown; a map
+without metric scale uses the steps of :func:`depth_unit`, stored with it) and
 ``frame-N.conf.png`` (uint8, confidence × 255), at the stage's width (320 px by default); the
 ``depth_maps`` table lists them with their intrinsics. Resumable like ``perceive``: each frame's
 intermediate results go to ``VERSION/depth/cache-KEY/`` (KEY: the config and the pose run) as
@@ -61,18 +62,28 @@ class DepthConfig:
             raise MapreviewError(f"unknown depth backend {self.backend!r}; choose one of {', '.join(BACKENDS)}")
 
 
-def write_depth_png(path: Path, depth: np.ndarray) -> None:
-    """(H, W) float32 metres (NaN unknown) as uint16 millimetres (0 unknown)."""
-    mm = np.where(np.isfinite(depth), np.clip(np.round(depth * 1000), 0, 65535), 0).astype(np.uint16)
-    cv2.imwrite(str(path), mm)
+#: PNG steps of a metric depth map: millimetres.
+METRIC_UNIT = 0.001
 
 
-def read_depth_png(path: Path) -> np.ndarray:
-    """(H, W) float32 metres, NaN unknown, from a uint16 millimetre PNG."""
-    mm = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if mm is None or mm.dtype != np.uint16 or mm.ndim != 2:
+def depth_unit(metric: bool, median_depth: float) -> float:
+    """Scene units per PNG step: millimetres for a metric map; else a 10 000th of the median
+    depth (a map in SfM units has any scale; 16 bits then reach 6.5 median depths)."""
+    return METRIC_UNIT if metric else float(median_depth) / 10000.0
+
+
+def write_depth_png(path: Path, depth: np.ndarray, unit: float = METRIC_UNIT) -> None:
+    """(H, W) float32 depth (NaN unknown) as uint16 steps of ``unit`` (0 unknown)."""
+    steps = np.where(np.isfinite(depth), np.clip(np.round(depth / unit), 0, 65535), 0).astype(np.uint16)
+    cv2.imwrite(str(path), steps)
+
+
+def read_depth_png(path: Path, unit: float = METRIC_UNIT) -> np.ndarray:
+    """(H, W) float32 depth in scene units (metres for metric maps), NaN unknown."""
+    steps = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if steps is None or steps.dtype != np.uint16 or steps.ndim != 2:
         raise MapreviewError(f"{path}: not a uint16 depth PNG")
-    return np.where(mm > 0, mm.astype(np.float32) / 1000.0, np.nan).astype(np.float32)
+    return np.where(steps > 0, steps.astype(np.float32) * np.float32(unit), np.nan).astype(np.float32)
 
 
 def _key(cfg: DepthConfig, pose_run: int) -> str:
@@ -126,7 +137,7 @@ def _finish_frame(job: dict) -> dict:
     if cfg.fill:
         _, rgb = _grey(job["path"], tuple(job["size"]))
         depth, conf = fill_planar(depth, conf, rgb, np.asarray(job["K"]), cfg)
-    result = _write(cache, idx, depth, conf, float(raw["seconds"]) + time.perf_counter() - t0)
+    result = _write(cache, idx, depth, conf, float(raw["seconds"]) + time.perf_counter() - t0, job["unit"])
     result["stereo_valid"] = stereo_valid
     done.write_text(json.dumps(result))
     return result
@@ -159,13 +170,13 @@ def _model_frame(job: dict) -> dict:
     if depth is None:
         return {"idx": idx, "error": f"too few SfM points ({len(uvz)}) to scale the model's depth"}
     conf = np.where(np.isfinite(depth), 0.5, 0).astype(np.float32)
-    result = _write(cache, idx, depth, conf, time.perf_counter() - t0)
+    result = _write(cache, idx, depth, conf, time.perf_counter() - t0, job["unit"])
     done.write_text(json.dumps(result))
     return result
 
 
-def _write(cache: Path, idx: int, depth: np.ndarray, conf: np.ndarray, seconds: float) -> dict:
-    write_depth_png(cache / f"frame-{idx}.depth.png", depth)
+def _write(cache: Path, idx: int, depth: np.ndarray, conf: np.ndarray, seconds: float, unit: float) -> dict:
+    write_depth_png(cache / f"frame-{idx}.depth.png", depth, unit)
     cv2.imwrite(str(cache / f"frame-{idx}.conf.png"), np.round(np.clip(conf, 0, 1) * 255).astype(np.uint8))
     valid = np.isfinite(depth)
     return {"idx": idx, "valid": float(valid.mean()), "seconds": seconds,
@@ -184,6 +195,7 @@ def run(ctx: StageContext) -> dict:
     with store.reader() as con:
         vid = store.require_version(con, ctx.site, ctx.version)
         pose_run = store.last_run(con, ctx.site, ctx.version, "pose")
+        rec = con.execute("SELECT alignment FROM reconstructions WHERE version_id = ?", [vid]).fetchone()
         rows = con.execute("SELECT idx, image_path, cam_from_world, camera_model, camera_params, width, height "
                            "FROM frames WHERE version_id = ? AND registered ORDER BY idx", [vid]).fetchall()
         seen = con.execute("SELECT t.frame_idx, t.u, t.v, p.x, p.y, p.z FROM point_tracks t JOIN sparse_points p "
@@ -211,12 +223,15 @@ def run(ctx: StageContext) -> dict:
     if not known:
         raise MapreviewError(f"{ctx.site}/{ctx.version}: no frame saw enough SfM points to bound its depth")
     fallback = (float(np.median([r[0] for r in known])), float(np.median([r[1] for r in known])))
+    metric = rec is not None and json.loads(rec[0]).get("scale_source") not in (None, "none")
+    all_z = np.concatenate([p[:, 2] for p in points.values()])
+    unit = depth_unit(metric, float(np.median(all_z[all_z > 0])))
 
     root = ctx.version_dir / DEPTH_DIR
     cache = root / f"cache-{_key(cfg, pose_run['run_id'])}"
     cache.mkdir(parents=True, exist_ok=True)
     stereo = config_dict(cfg.stereo)
-    base = {idx: {"idx": idx, "path": paths[idx], "size": list(size), "cache": str(cache), "stereo": stereo,
+    base = {idx: {"idx": idx, "path": paths[idx], "size": list(size), "cache": str(cache), "stereo": stereo, "unit": unit,
                   "K": scale_intrinsics(K_full[idx], sx, sy).tolist(), "pose": poses[idx].tolist()} for idx in poses}
     bar = ctx.progress(None, "depth")
 
@@ -273,12 +288,12 @@ def run(ctx: StageContext) -> dict:
 
     def write(con: duckdb.DuckDBPyConnection, run_id: int) -> None:
         con.execute("DELETE FROM depth_maps WHERE version_id = ?", [vid])
-        con.executemany("INSERT INTO depth_maps VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)", [
-            (vid, i, run_id, f"{DEPTH_DIR}/{files}/frame-{i}.depth.png", f"{DEPTH_DIR}/{files}/frame-{i}.conf.png",
+        con.executemany("INSERT INTO depth_maps VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)", [
+            (vid, i, run_id, f"{DEPTH_DIR}/{files}/frame-{i}.depth.png", unit, f"{DEPTH_DIR}/{files}/frame-{i}.conf.png",
              size[0], size[1], np.asarray(base[i]["K"]).ravel().tolist(), r["valid"], r["median_m"])
             for i, r in sorted(ok.items())])
 
-    summary = {"frames": len(poses), "with_depth": len(ok), "failed": len(failed), "backend": cfg.backend,
+    summary = {"frames": len(poses), "with_depth": len(ok), "failed": len(failed), "backend": cfg.backend, "unit": unit,
                "size": list(size), "valid_fraction": float(np.mean([r["valid"] for r in ok.values()])),
                "seconds_per_frame": float(np.mean([r["seconds"] for r in ok.values()]))}
     if cfg.backend == "plane-sweep":

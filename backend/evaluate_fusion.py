@@ -61,7 +61,8 @@ def _gt_frames(seq, names: list[str], size: tuple[int, int], K: np.ndarray) -> l
         depth[depth <= 0] = np.nan
         rgb = cv2.cvtColor(cv2.resize(cv2.imread(str(seq.folder / name)), size, interpolation=cv2.INTER_AREA),
                            cv2.COLOR_BGR2RGB)
-        lab = cv2.imread(str(seq.folder / f"{stem}.label.png"), cv2.IMREAD_UNCHANGED)
+        lab_path = seq.folder / f"{stem}.label.png"
+        lab = cv2.imread(str(lab_path), cv2.IMREAD_UNCHANGED) if lab_path.exists() else None
         lab = cv2.resize(lab, size, interpolation=cv2.INTER_NEAREST) if lab is not None else None
         out.append(FusionFrame(i, depth, rgb, K, np.linalg.inv(seq.world_from_cam[i])[:3], lab))
     return out

@@ -57,9 +57,9 @@ def map_dirs(version_dir: Path) -> list[Path]:
 def load_frames(ctx_dir: Path, rows: list[tuple], with_labels: bool) -> tuple[list[FusionFrame], list[str]]:
     """FusionFrames of the stored depth maps; problems (unreadable files) as notes."""
     frames, notes = [], []
-    for idx, image_path, pose, depth_path, conf_path, w, h, K, labels_path in rows:
+    for idx, image_path, pose, depth_path, unit, conf_path, w, h, K, labels_path in rows:
         try:
-            depth = read_depth_png(ctx_dir / depth_path)
+            depth = read_depth_png(ctx_dir / depth_path, unit)
             color = cv2.cvtColor(cv2.resize(decode_image(ctx_dir / image_path), (w, h), interpolation=cv2.INTER_AREA),
                                  cv2.COLOR_BGR2RGB)
         except (MapreviewError, FrameSourceError) as exc:
@@ -88,7 +88,8 @@ def run(ctx: StageContext) -> dict:
         vid = store.require_version(con, ctx.site, ctx.version)
         rec = con.execute("SELECT alignment FROM reconstructions WHERE version_id = ?", [vid]).fetchone()
         rows = con.execute(
-            "SELECT f.idx, f.image_path, f.cam_from_world, d.depth_path, d.confidence_path, d.width, d.height, d.K, "
+            "SELECT f.idx, f.image_path, f.cam_from_world, d.depth_path, d.depth_unit, d.confidence_path, d.width, "
+            "d.height, d.K, "
             "det.artifact FROM frames f JOIN depth_maps d ON d.version_id = f.version_id AND d.frame_idx = f.idx "
             "LEFT JOIN detections det ON det.version_id = f.version_id AND det.frame_idx = f.idx "
             "AND det.module = 'floor' WHERE f.version_id = ? AND f.registered ORDER BY f.idx", [vid]).fetchall()
@@ -105,8 +106,9 @@ def run(ctx: StageContext) -> dict:
         ctx.note(f"{len(frames) - labelled} of {len(frames)} frames have no perception labels (run perceive)")
     median = float(np.nanmedian(np.concatenate([f.depth[np.isfinite(f.depth)] for f in frames])))
     fusion = cfg.fusion
-    if not metric:  # depths in SfM units: the depth limit follows the scene's own scale
-        fusion = replace(fusion, depth_max_m=fusion.depth_max_median * median)
+    if not metric:  # depths in SfM units: the depth limit follows the scene's own scale, no metre bounds
+        fusion = replace(fusion, depth_max_m=fusion.depth_max_median * median, min_voxel_m=0.0,
+                         max_voxel_m=float("inf"))
     voxel = voxel_size(median, fusion)
     bar = ctx.progress(2, "fuse")
     try:

@@ -150,7 +150,8 @@ MIGRATIONS += (
             version_id INTEGER NOT NULL,
             frame_idx INTEGER NOT NULL,
             run_id INTEGER NOT NULL,
-            depth_path VARCHAR NOT NULL,      -- uint16 millimetres, 0 = unknown; relative to the version folder
+            depth_path VARCHAR NOT NULL,      -- uint16 steps of depth_unit, 0 = unknown; relative to the version folder
+            depth_unit DOUBLE NOT NULL,       -- scene units per step: 0.001 (mm) for metric maps
             confidence_path VARCHAR NOT NULL, -- uint8, confidence x 255
             width INTEGER NOT NULL,
             height INTEGER NOT NULL,

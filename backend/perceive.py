@@ -141,7 +141,7 @@ def _perceive_frame(job: dict) -> dict:
         hint = SceneHint(**job["hint"])
         if job.get("depth_path"):
             try:
-                hint.depth_m = read_depth_png(Path(job["depth_path"]))
+                hint.depth_m = read_depth_png(Path(job["depth_path"]), job["depth_unit"])
             except MapreviewError:
                 pass  # the drive's depth is a help, not a need: the backend's depth stands in
         nb = job.get("neighbour")
@@ -196,8 +196,9 @@ def run(ctx: StageContext) -> dict:
                            "FROM frames WHERE version_id = ? ORDER BY idx", [vid]).fetchall()
         rec = con.execute("SELECT alignment FROM reconstructions WHERE version_id = ?", [vid]).fetchone()
         depth_run = ctx.store.last_run(con, ctx.site, ctx.version, "depth")
-        depth_of = dict(con.execute("SELECT frame_idx, depth_path FROM depth_maps WHERE version_id = ?",
-                                    [vid]).fetchall()) if cfg.use_poses else {}
+        depth_of = {i: (p, u) for i, p, u in con.execute(
+            "SELECT frame_idx, depth_path, depth_unit FROM depth_maps WHERE version_id = ?", [vid]).fetchall()
+        } if cfg.use_poses else {}
         seen = con.execute("SELECT t.frame_idx, t.u, t.v, p.x, p.y, p.z FROM point_tracks t JOIN sparse_points p "
                            "USING (version_id, point_id) WHERE t.version_id = ? ORDER BY t.frame_idx",
                            [vid]).fetchnumpy()
@@ -215,7 +216,8 @@ def run(ctx: StageContext) -> dict:
         if cfg.use_poses and registered and pose is not None and params:
             job.update(_drive_geometry(idx, poses, model, params, seen, metric, image_of))
             if idx in depth_of and metric:
-                job["depth_path"] = str(ctx.version_dir / depth_of[idx])
+                job["depth_path"] = str(ctx.version_dir / depth_of[idx][0])
+                job["depth_unit"] = depth_of[idx][1]
         jobs.append(job)
     results: dict[int, dict] = {}
     bar = ctx.progress(len(jobs), "perceive")

@@ -107,3 +107,24 @@ def test_export_refuses_paths_outside_the_viewer_folder_and_missing_maps(fused_w
         export_map(Workspace(fused_ws), "s", "v1", "obj", root / "x.obj")
     with pytest.raises(MapreviewError, match="unknown version|no version|not found"):
         export_map(Workspace(fused_ws), "s", "v9", "glb", root / "x.glb")
+
+
+def test_depth_stage_with_a_depth_anything_model(fused_ws, tmp_path):
+    """The model path end to end: a tiny ONNX model with Depth Anything V2's signature, its output
+    fitted to each frame's SfM points (runs last: it replaces the fixture's depth maps)."""
+    from tiny_onnx import depth_anything
+
+    from backend.depth import DepthConfig, read_depth_png
+    from backend.pipeline import process
+
+    model = depth_anything(tmp_path / "tiny-depth-anything.onnx")
+    results = process(Workspace(fused_ws), "s", "v1", configs={"depth": DepthConfig(backend="depth-anything-v2",
+                                                                                   model=str(model))}, until="depth")
+    summary = results["depth"]
+    assert summary["backend"] == "depth-anything-v2" and summary["with_depth"] + summary["failed"] == 14
+    assert summary["with_depth"] >= 10
+    store = Workspace(fused_ws).store()
+    with store.reader() as con:
+        rows = con.execute("SELECT depth_path, width, height FROM depth_maps").fetchall()
+    depth = read_depth_png(Workspace(fused_ws).version_dir("s", "v1") / rows[0][0])
+    assert depth.shape == (rows[0][2], rows[0][1]) and np.nanmin(depth) > 0

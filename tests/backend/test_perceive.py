@@ -51,6 +51,8 @@ def test_perceive_stage_stores_every_module_and_resumes(small_drive, tmp_path, c
     vp = {i: json.loads(values) for i, m, _, _, values, _ in rows if m == "vp"}
     assert fused[0][1]["modules"] == [fused[0][1]["modules"][0], fused[0][1]["modules"][1], fused[0][1]["modules"][2]]
     assert vp[0]["horizon_source"] == "hint"  # from the pose: the world is Z up
+    depth = {i: json.loads(values) for i, m, _, _, values, _ in rows if m == "depth"}
+    assert depth[0]["depth_source"] == "drive+geometric" and depth[0]["metric"]  # the depth stage's map
     # The horizon of frame 0's stored pose (the pose's own accuracy is tests/backend/test_demo.py's).
     store = Workspace(ws).store()
     with store.reader() as con:
