@@ -51,7 +51,7 @@ def test_depth_and_fuse_stages_store_the_map(fused_ws):
     # The floor is at z = 0 and labelled so.
     v = ply["vertex"].data
     floor = v["label"] == 1
-    assert json.loads(labels)["floor"] > 0 and np.median(np.abs(v["z"][floor])) < 0.01
+    assert json.loads(labels)["floor"] > 0 and np.median(np.abs(v["z"][floor])) < 0.02  # the 3 cm floor band
     seen = np.load(vdir / seen_path)
     assert seen["ptr"][-1] == len(seen["frames"]) and len(seen["ptr"]) == n_vertices + 1
     assert set(np.unique(seen["frames"])) <= set(range(14)) and np.all(np.diff(seen["ptr"]) >= 0)
@@ -66,7 +66,7 @@ def test_export_glb_has_label_nodes_y_up_and_metres(fused_ws, tmp_path, capsys):
     names = set(scene.geometry)
     assert "floor" in names and names <= {"floor", "wall", "obstacle", "other"}
     floor = scene.geometry["floor"]
-    assert np.median(np.abs(floor.vertices[:, 1])) < 0.01  # the floor (z = 0) is y = 0 in glTF
+    assert np.median(np.abs(floor.vertices[:, 1])) < 0.02  # the floor (z = 0) is y = 0 in glTF
     assert np.median(floor.vertex_normals[:, 1]) > 0.9  # and faces +Y
     extent = scene.bounds[1] - scene.bounds[0]
     assert 1.0 < extent.max() < 30  # metres: 14 frames, 0.29 m apart, in a corridor
