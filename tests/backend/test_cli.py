@@ -8,7 +8,7 @@ from backend.cli import main
 def test_process_skips_what_is_done_and_records_config(tmp_path, capsys, small_drive):
     ws = tmp_path / "ws"
     assert main(["--workspace", str(ws), "ingest", "demo", "v1", str(small_drive / "v1"), "--fps", "0"]) == 0
-    assert main(["--workspace", str(ws), "process", "demo", "v1"]) == 0
+    assert main(["--workspace", str(ws), "process", "demo", "v1", "--until", "pose"]) == 0
     assert "ingest: already done" in capsys.readouterr().out
     from backend.workspace import Workspace
 

@@ -40,7 +40,7 @@ def test_perceive_stage_stores_every_module_and_resumes(small_drive, tmp_path, c
     cache = version_dir / "perception" / f"cache-{_key(PerceiveConfig(), depth_run)}"
     cache.mkdir(parents=True)
     (cache / "frame-3.json").write_text(json.dumps({"idx": 3, "error": "marker from the killed run"}))
-    assert main(["--workspace", str(ws), "process", "s", "v1"]) == 0
+    assert main(["--workspace", str(ws), "process", "s", "v1", "--until", "perceive"]) == 0
     out = capsys.readouterr()
     assert "perceive: done" in out.out and "marker from the killed run" in out.err
     rows = _detections(ws)
@@ -62,7 +62,7 @@ def test_perceive_stage_stores_every_module_and_resumes(small_drive, tmp_path, c
     labels = cv2.imread(str(version_dir / next(a for i, m, *_, a in rows if m == "floor" and i == 0)), -1)
     assert labels.shape == (240, 320) and set(np.unique(labels)) <= {0, 1, 4}
     assert (version_dir / fused[0][2]).exists() and not cache.exists()
-    assert main(["--workspace", str(ws), "process", "s", "v1"]) == 0
+    assert main(["--workspace", str(ws), "process", "s", "v1", "--until", "perceive"]) == 0
     assert "perceive: already done" in capsys.readouterr().out
     # New frames: the old detections and their files go with the old frames.
     assert main(["--workspace", str(ws), "ingest", "s", "v1", str(src), "--fps", "0", "--blur-ratio", "0",

@@ -50,7 +50,7 @@ def test_two_unconnected_halves_keep_the_larger_and_say_why(tmp_path, small_driv
     (src / "camera-intrinsics.txt").symlink_to(small_drive / "v1" / "camera-intrinsics.txt")
     ws = tmp_path / "ws"
     assert main(["--workspace", str(ws), "ingest", "s", "v1", str(src), "--fps", "0"]) == 0
-    assert main(["--workspace", str(ws), "process", "s", "v1"]) == 0
+    assert main(["--workspace", str(ws), "process", "s", "v1", "--until", "pose"]) == 0
     frames, rec = _posed(ws, "s", "v1")
     assert rec["registered"] == 12 and [f[2] for f in frames] == [True] * 12 + [False] * 10
     assert rec["other_models"] and rec["other_models"][0]["frames"] == 10
@@ -66,7 +66,7 @@ def test_global_mapper_option(tmp_path, small_drive):
     assert main(["--workspace", str(ws), "ingest", "d", "v1", str(small_drive / "v1"), "--fps", "0",
                  "--max-frames", "20"]) == 0
     assert main(["--workspace", str(ws), "process", "d", "v1", "--mapper", "global",
-                 "--intrinsics", "250,250,160,120"]) == 0
+                 "--intrinsics", "250,250,160,120", "--until", "pose"]) == 0
     frames, rec = _posed(ws, "d", "v1")
     assert rec["registered"] == 20 and all(f[2] for f in frames)
     store = Workspace(ws).store()
@@ -80,7 +80,7 @@ def test_low_resolution_drive_registers_every_frame(tmp_path, small_drive):
     # continuing from the largest model with relaxed pose thresholds joins the parts.
     ws = tmp_path / "ws"
     assert main(["--workspace", str(ws), "ingest", "d", "v2", str(small_drive / "v2"), "--fps", "0"]) == 0
-    assert main(["--workspace", str(ws), "process", "d", "v2"]) == 0
+    assert main(["--workspace", str(ws), "process", "d", "v2", "--until", "pose"]) == 0
     frames, rec = _posed(ws, "d", "v2")
     # Mapping is multi-threaded and not bit-repeatable: allow a straggler, not a split.
     assert rec["registered"] >= 46 and all(m["frames"] < 3 for m in rec["other_models"])
