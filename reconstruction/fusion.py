@@ -216,7 +216,8 @@ def fuse_labels(positions: np.ndarray, frames: Iterable[FusionFrame], cfg: Fusio
 class StructureConfig:
     """Geometric label rules of :func:`refine_labels` (world Z up, floor at z = 0, metres)."""
 
-    floor_band_m: float = 0.03  #: a floor point lies below this height (z = 0 is the floor)
+    floor_band_m: float = 0.03  #: a floor point lies below this height (z = 0 is the floor) ...
+    floor_below_m: float = 0.1  #: ... and above this depth below it
     floor_vote_band_m: float = 0.1  #: where perception's votes say floor, within this height of z = 0
     wall_normal_z: float = 0.3  #: wall candidates face sideways (|normal z| below this)
     wall_cell_m: float = 0.15  #: floor cells for the wall test
@@ -233,9 +234,9 @@ def refine_labels(positions: np.ndarray, normals: np.ndarray, fused: LabelFusion
 
     Perception labels floor and the obstacles in the driving path; it says nothing of walls,
     and a frame sees most objects only off its path. The aligned map knows more: the floor is
-    z = 0 (what lies below ``floor_band_m``, or is voted floor below ``floor_vote_band_m``);
-    walls face sideways where the surface above the same floor cell reaches wall height; the
-    ceiling faces down from above; anything else standing below ``obstacle_max_z_m`` is an
+    z = 0 (what lies within ``floor_band_m`` above and ``floor_below_m`` below it, or is voted
+    floor below ``floor_vote_band_m``); walls face sideways where the surface above the same
+    floor cell reaches wall height; the ceiling faces down from above; anything else standing below ``obstacle_max_z_m`` is an
     obstacle (a picture on a wall is part of the wall). Walls take precedence, then the floor,
     the ceiling, perception's obstacle votes, and what stands on the floor. Confidence: the final
     label's share of the frames' votes, at least ``rule_confidence`` where a rule gave the label.
@@ -248,8 +249,9 @@ def refine_labels(positions: np.ndarray, normals: np.ndarray, fused: LabelFusion
     nz = normals[:, 2]
     z = positions[:, 2]
     # Within the band of the floor plane (sideways-facing there only where it is a wall's foot),
-    # or below it (in an aligned map only floor noise lies there).
-    floor = z <= cfg.floor_band_m
+    # or just below it (floor noise); farther below lie only phantoms (reflections in a glossy
+    # floor seen by stereo), which stay "other".
+    floor = (z <= cfg.floor_band_m) & (z >= -cfg.floor_below_m)
     ceiling = (nz <= cfg.ceiling_normal_z) & (z >= cfg.ceiling_min_z_m)
     # Walls: sideways-facing surface in a floor cell whose surface reaches wall height. Objects
     # end lower; a wall is seen to its top from farther back along the drive.
@@ -261,7 +263,7 @@ def refine_labels(positions: np.ndarray, normals: np.ndarray, fused: LabelFusion
     np.maximum.at(top, col[~ceiling], z[~ceiling])
     wall = side & (top[col] >= cfg.wall_min_top_m)
     perceived_obstacle = labels == Label.OBSTACLE
-    perceived_floor = (labels == Label.FLOOR) & (np.abs(z) <= cfg.floor_vote_band_m)
+    perceived_floor = (labels == Label.FLOOR) & (np.abs(z) <= cfg.floor_vote_band_m)  # noisy far floor
     labels[:] = Label.OTHER
     standing = (z > cfg.floor_band_m) & (z < cfg.obstacle_max_z_m) & ~ceiling
     for mask, lab in ((standing, Label.OBSTACLE), (perceived_obstacle, Label.OBSTACLE), (ceiling, Label.OTHER),
