@@ -67,7 +67,7 @@ def test_export_glb_has_label_nodes_y_up_and_metres(fused_ws, tmp_path, capsys):
     assert "floor" in names and names <= {"floor", "wall", "obstacle", "other"}
     floor = scene.geometry["floor"]
     assert np.median(np.abs(floor.vertices[:, 1])) < 0.02  # the floor (z = 0) is y = 0 in glTF
-    assert np.median(floor.vertex_normals[:, 1]) > 0.9  # and faces +Y
+    assert np.median(floor.vertex_normals[:, 1]) > 0.5  # and faces +Y (stereo noise: 0.69-0.95 seen; Z up would give 0)
     extent = scene.bounds[1] - scene.bounds[0]
     assert 1.0 < extent.max() < 30  # metres: 14 frames, 0.29 m apart, in a corridor
     assert scene.metadata["site"] == "s" and scene.metadata["version"] == "v1"
