@@ -61,7 +61,17 @@ def cmd_demo(args: argparse.Namespace) -> int:
     for v, files in result["exports"].items():
         print(f"map of {result['site']}/{v}: " + ", ".join(files))
     if not args.no_view:
-        print("(the viewer is not part of this release yet: nothing to serve; results are in the store above)")
+        from viewer.app import serve
+
+        serve(ws, host=args.host, port=args.port, site=result["site"])
+    return 0
+
+
+def cmd_view(args: argparse.Namespace) -> int:
+    from viewer.app import serve
+
+    serve(Workspace.resolve(args.workspace), host=args.host, port=args.port, site=args.site, version=args.version,
+          point_budget=args.point_budget)
     return 0
 
 
@@ -131,10 +141,9 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 
 def cmd_process(args: argparse.Namespace) -> int:
+    from backend.perceive import PerceiveConfig
     from backend.pipeline import process
     from backend.pose import PoseConfig
-
-    from backend.perceive import PerceiveConfig
 
     ws = Workspace.resolve(args.workspace)
     if not args.boundaries and (ws.root / "obstacle-boundaries.json").exists():
@@ -253,7 +262,7 @@ def cmd_train_obstacles(args: argparse.Namespace) -> int:
     if out.exists() and not args.force:
         raise MapreviewError(f"{out}: exists; pass --force to replace it")
     save_boundaries(out, fitted["gap"], fitted["dispersion"],
-                    {"datasets": args.datasets, "frames": int(len(y)), "obstacle_frames": int(y.sum()), "c": args.c,
+                    {"datasets": args.datasets, "frames": len(y), "obstacle_frames": int(y.sum()), "c": args.c,
                      "backends": cfg.backends.__dict__, **report})
     print(f"boundaries written to {out} (use with --boundaries)")
     return 0
@@ -284,10 +293,23 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--seed", type=int, default=7, help="seed of textures and camera wobble (default 7)")
         p.add_argument("--size", type=_size, default=(640, 480), metavar="WxH", help="image size (default 640x480)")
 
+    def view_options(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--host", default="127.0.0.1", help="address to serve on (0.0.0.0: every interface)")
+        p.add_argument("--port", type=int, default=8080, help="port to serve on (default 8080)")
+
     p = sub.add_parser("demo", parents=[common], help="generate the demo site (two versions), ingest and process it")
     drive_options(p)
     p.add_argument("--no-view", action="store_true", help="stop before serving the viewer")
+    view_options(p)
     p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("view", parents=[common], help="serve the browser viewer of the workspace's maps")
+    p.add_argument("site", nargs="?", help="the site to open first (default: the first)")
+    p.add_argument("version", nargs="?", help="the version to open first (default: the newest)")
+    p.add_argument("--point-budget", type=int, default=1_000_000,
+                   help="most points of a cloud sent to a browser (voxel-decimated; default 1000000)")
+    view_options(p)
+    p.set_defaults(func=cmd_view)
 
     p = sub.add_parser("generate-demo", parents=[common], help="write the synthetic demo drive with ground truth")
     p.add_argument("out", help="output folder (one sequence folder per version + site.json)")

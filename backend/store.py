@@ -13,7 +13,7 @@ import json
 import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 import duckdb
@@ -24,7 +24,7 @@ from backend.migrations import LATEST, MIGRATIONS, Migration
 
 def utcnow() -> datetime:
     """The current time in UTC, naive (as stored in TIMESTAMP columns)."""
-    return datetime.now(timezone.utc).replace(tzinfo=None)
+    return datetime.now(UTC).replace(tzinfo=None)
 
 
 class Store:
@@ -37,12 +37,14 @@ class Store:
         self._migrated = False
 
     # -- connections -------------------------------------------------------------------------
-    def _connect(self, read_only: bool) -> duckdb.DuckDBPyConnection:
+    def _connect(self) -> duckdb.DuckDBPyConnection:
+        # Always read-write: DuckDB refuses a read-only and a read-write connection to one file
+        # in one process at once, and the viewer's threads read and write concurrently.
         deadline = time.monotonic() + self.lock_timeout_s
         delay = 0.05
         while True:
             try:
-                return duckdb.connect(str(self.path), read_only=read_only)
+                return duckdb.connect(str(self.path))
             except duckdb.IOException as exc:
                 text = str(exc)
                 if "lock" not in text.lower():
@@ -61,7 +63,7 @@ class Store:
     def transaction(self) -> Iterator[duckdb.DuckDBPyConnection]:
         """A read-write connection inside BEGIN ... COMMIT (ROLLBACK on any exception)."""
         self.migrate()
-        con = self._connect(read_only=False)
+        con = self._connect()
         try:
             con.execute("BEGIN TRANSACTION")
             try:
@@ -75,9 +77,10 @@ class Store:
 
     @contextmanager
     def reader(self) -> Iterator[duckdb.DuckDBPyConnection]:
-        """A read-only connection (a missing store reads as an empty, migrated one)."""
+        """A connection for reading, outside any transaction (a missing store reads as an empty,
+        migrated one)."""
         self.migrate()
-        con = self._connect(read_only=True)
+        con = self._connect()
         try:
             yield con
         finally:
@@ -88,7 +91,7 @@ class Store:
         """The schema version of the file (0 for a new or empty file)."""
         if not self.path.exists():
             return 0
-        con = self._connect(read_only=True)
+        con = self._connect()
         try:
             return _schema_version(con)
         finally:
@@ -109,7 +112,7 @@ class Store:
         if self.path.exists() and self.schema_version() == latest:
             self._migrated = True
             return latest
-        con = self._connect(read_only=False)
+        con = self._connect()
         try:
             con.execute("CREATE TABLE IF NOT EXISTS schema_migrations ("
                         "version INTEGER PRIMARY KEY, description VARCHAR NOT NULL, applied_at TIMESTAMP NOT NULL)")

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
@@ -35,3 +38,29 @@ def small_drive(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("drive")
     generate_site(out, SMALL_DRIVE)
     return out
+
+
+@dataclass(frozen=True)
+class DemoRun:
+    """A workspace made by ``mapreview demo --no-view`` as the README runs it (read-only: copy
+    it to change it)."""
+
+    workspace: Path
+    stdout: str
+    stderr: str
+
+
+@pytest.fixture(scope="session")
+def demo_run(tmp_path_factory) -> DemoRun:
+    """The demo, run once for the whole session (about 6 minutes on 2 cores).
+
+    ``$MAPREVIEW_TEST_DEMO_WORKSPACE`` names a finished demo workspace to use instead (for
+    iterating on the viewer's tests; the demo's own test then fails on the missing output)."""
+    given = os.environ.get("MAPREVIEW_TEST_DEMO_WORKSPACE")
+    if given:
+        return DemoRun(Path(given), "", "")
+    ws = tmp_path_factory.mktemp("demo") / "ws"
+    cmd = [sys.executable, "-m", "backend.cli", "--workspace", str(ws), "demo", "--no-view"]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=1500)
+    assert out.returncode == 0, out.stderr
+    return DemoRun(ws, out.stdout, out.stderr)

@@ -39,11 +39,9 @@ def _poses(ws, version):
 
 
 @pytest.mark.slow
-def test_demo_end_to_end(tmp_path, capsys):
-    ws = tmp_path / "ws"
+def test_demo_end_to_end(demo_run, tmp_path):
+    ws, out = demo_run.workspace, demo_run
     cmd = [sys.executable, "-m", "backend.cli", "--workspace", str(ws), "demo", "--no-view"]
-    out = subprocess.run(cmd, capture_output=True, text=True, timeout=1500)
-    assert out.returncode == 0, out.stderr
     assert "stages done: ingest, pose, depth, perceive, fuse" in out.stdout
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert again.returncode == 0 and "rendering" not in again.stderr  # nothing re-rendered or re-run

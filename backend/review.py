@@ -1,0 +1,163 @@
+"""What people add to a map: review verdicts on frames and annotations drawn on the map.
+
+Both are written to the store at once, each in its own transaction, so nothing is lost when the
+viewer stops. Annotations are soft-deleted (``deleted_at``) and versioned by ``updated_at``:
+:func:`annotations_revision` changes whenever any annotation of a version does, which is how
+viewers notice what other viewers (or other processes) changed.
+"""
+
+from __future__ import annotations
+
+import json
+import uuid
+from dataclasses import asdict, dataclass, field
+from datetime import datetime
+
+import numpy as np
+
+from backend.errors import MapreviewError
+from backend.store import utcnow
+from backend.workspace import Workspace
+
+VERDICTS = ("true_positive", "false_positive", "wrong_label")
+KINDS = ("polyline", "polygon", "freehand", "measurement")
+STATUSES = ("open", "in progress", "resolved")
+CATEGORIES = ("missing in drawing", "moved object", "blocked route", "false detection", "other")
+
+
+def add_review(workspace: Workspace, site: str, version: str, frame_idx: int, verdict: str, author: str,
+               note: str | None = None) -> int:
+    """Store a review verdict on a frame's obstacle result; returns its id."""
+    if verdict not in VERDICTS:
+        raise MapreviewError(f"unknown review verdict {verdict!r}; choose one of {', '.join(VERDICTS)}")
+    if not author.strip():
+        raise MapreviewError("a review needs an author")
+    store = workspace.store()
+    with store.transaction() as con:
+        vid = store.require_version(con, site, version)
+        if con.execute("SELECT 1 FROM frames WHERE version_id = ? AND idx = ?", [vid, frame_idx]).fetchone() is None:
+            raise MapreviewError(f"{site}/{version} has no frame {frame_idx}")
+        return int(con.execute(
+            "INSERT INTO reviews (version_id, frame_idx, verdict, author, note, created_at) VALUES (?, ?, ?, ?, ?, ?) "
+            "RETURNING review_id", [vid, frame_idx, verdict, author.strip(), note, utcnow()]).fetchone()[0])
+
+
+def latest_reviews(workspace: Workspace, site: str, version: str) -> dict[int, dict]:
+    """frame index -> its latest review ``{"verdict", "author", "note", "created_at"}``."""
+    store = workspace.store()
+    with store.reader() as con:
+        vid = store.require_version(con, site, version)
+        rows = con.execute("SELECT frame_idx, verdict, author, note, created_at FROM reviews WHERE version_id = ? "
+                           "QUALIFY row_number() OVER (PARTITION BY frame_idx ORDER BY review_id DESC) = 1",
+                           [vid]).fetchall()
+    return {i: {"verdict": v, "author": a, "note": n, "created_at": t} for i, v, a, n, t in rows}
+
+
+@dataclass
+class Annotation:
+    """A drawing on the map. ``points`` (N, 3) in the world frame, metres; ``camera`` is the view
+    it was drawn from: ``{"position", "look_at", "up"}`` (world frame)."""
+
+    kind: str
+    points: list[list[float]]
+    title: str
+    author: str
+    note: str = ""
+    status: str = "open"
+    category: str | None = None
+    camera: dict | None = None
+    annotation_id: str = field(default_factory=lambda: uuid.uuid4().hex)
+    created_at: datetime | None = None
+    updated_at: datetime | None = None
+
+    def check(self) -> None:
+        """Raise MapreviewError naming what is wrong with this annotation."""
+        if self.kind not in KINDS:
+            raise MapreviewError(f"unknown annotation kind {self.kind!r}; choose one of {', '.join(KINDS)}")
+        if self.status not in STATUSES:
+            raise MapreviewError(f"unknown annotation status {self.status!r}; choose one of {', '.join(STATUSES)}")
+        least = {"polygon": 3, "measurement": 2}.get(self.kind, 2)
+        if self.kind == "measurement" and len(self.points) != 2:
+            raise MapreviewError(f"a measurement has two points, not {len(self.points)}")
+        if len(self.points) < least or any(len(p) != 3 for p in self.points):
+            raise MapreviewError(f"a {self.kind} needs at least {least} points of 3 coordinates")
+        if not self.title.strip():
+            raise MapreviewError("an annotation needs a title")
+        if not self.author.strip():
+            raise MapreviewError("an annotation needs an author")
+
+    @property
+    def length_m(self) -> float:
+        """Length of the line through the points (closed for a polygon), metres."""
+        p = np.asarray(self.points, float)
+        if self.kind == "polygon":
+            p = np.vstack([p, p[:1]])
+        return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
+
+
+def save_annotation(workspace: Workspace, site: str, version: str, ann: Annotation) -> Annotation:
+    """Insert or update (by ``annotation_id``) an annotation; returns it with its times set."""
+    ann.check()
+    store = workspace.store()
+    now = utcnow()
+    with store.transaction() as con:
+        vid = store.require_version(con, site, version)
+        old = con.execute("SELECT created_at FROM annotations WHERE annotation_id = ? AND deleted_at IS NULL",
+                          [ann.annotation_id]).fetchone()
+        values = [ann.kind, json.dumps(ann.points), ann.title.strip(), ann.note, ann.status, ann.category,
+                  ann.author.strip(), json.dumps(ann.camera) if ann.camera else None]
+        if old is None:
+            con.execute("INSERT INTO annotations (annotation_id, version_id, kind, points, title, note, status, "
+                        "category, author, camera, created_at, updated_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                        [ann.annotation_id, vid, *values, now, now])
+            ann.created_at = now
+        else:
+            con.execute("UPDATE annotations SET kind = ?, points = ?, title = ?, note = ?, status = ?, category = ?, "
+                        "author = ?, camera = ?, updated_at = ? WHERE annotation_id = ?",
+                        [*values, now, ann.annotation_id])
+            ann.created_at = old[0]
+    ann.updated_at = now
+    return ann
+
+
+def delete_annotation(workspace: Workspace, site: str, version: str, annotation_id: str) -> None:
+    """Mark an annotation deleted (it stays in the store, out of every list)."""
+    store = workspace.store()
+    with store.transaction() as con:
+        vid = store.require_version(con, site, version)
+        n = con.execute("UPDATE annotations SET deleted_at = ?, updated_at = ? WHERE annotation_id = ? "
+                        "AND version_id = ? AND deleted_at IS NULL RETURNING 1",
+                        [utcnow(), utcnow(), annotation_id, vid]).fetchall()
+        if not n:
+            raise MapreviewError(f"{site}/{version} has no annotation {annotation_id}")
+
+
+def list_annotations(workspace: Workspace, site: str, version: str, status: str | None = None) -> list[Annotation]:
+    """The version's annotations (oldest first), optionally of one status."""
+    store = workspace.store()
+    with store.reader() as con:
+        vid = store.require_version(con, site, version)
+        rows = con.execute("SELECT annotation_id, kind, points, title, note, status, category, author, camera, "
+                           "created_at, updated_at FROM annotations WHERE version_id = ? AND deleted_at IS NULL "
+                           "AND (? IS NULL OR status = ?) ORDER BY created_at, annotation_id",
+                           [vid, status, status]).fetchall()
+    return [Annotation(kind=k, points=json.loads(p), title=t, author=a, note=n or "", status=s, category=c,
+                       camera=json.loads(cam) if cam else None, annotation_id=i, created_at=ca, updated_at=ua)
+            for i, k, p, t, n, s, c, a, cam, ca, ua in rows]
+
+
+def annotations_revision(workspace: Workspace, site: str, version: str) -> tuple:
+    """A value that changes whenever an annotation of the version is added, changed or deleted."""
+    store = workspace.store()
+    with store.reader() as con:
+        vid = store.require_version(con, site, version)
+        return tuple(con.execute("SELECT count(*), max(updated_at) FROM annotations WHERE version_id = ?",
+                                 [vid]).fetchone())
+
+
+def annotation_dict(ann: Annotation) -> dict:
+    """An annotation as JSON types (times as ISO strings)."""
+    d = asdict(ann)
+    for k in ("created_at", "updated_at"):
+        d[k] = d[k].isoformat(timespec="seconds") if d[k] else None
+    return d

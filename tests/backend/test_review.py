@@ -1,0 +1,75 @@
+"""Review verdicts and annotations in the store: saved at once, updated, soft-deleted, listed,
+with clear errors for bad input, and a revision that changes with every edit."""
+
+from __future__ import annotations
+
+import pytest
+
+from backend.errors import MapreviewError
+from backend.review import (Annotation, add_review, annotations_revision, delete_annotation, latest_reviews,
+                            list_annotations, save_annotation)
+from backend.store import utcnow
+from backend.workspace import Workspace
+
+
+@pytest.fixture()
+def ws(tmp_path) -> Workspace:
+    ws = Workspace(tmp_path / "ws")
+    store = ws.store()
+    with store.transaction() as con:
+        vid = store.ensure_version(con, "site", "v1", source="/drive", source_kind="images")
+        for i in range(3):
+            con.execute("INSERT INTO frames (version_id, idx, image_path, source_name, width, height, sharpness) "
+                        "VALUES (?, ?, ?, ?, 640, 480, 10)", [vid, i, f"f/{i}.png", f"{i}.png"])
+    return ws
+
+
+def test_reviews_keep_every_verdict_and_report_the_latest(ws):
+    add_review(ws, "site", "v1", 1, "true_positive", "ann")
+    add_review(ws, "site", "v1", 1, "false_positive", "bob", note="a poster")
+    latest = latest_reviews(ws, "site", "v1")
+    assert list(latest) == [1] and latest[1]["verdict"] == "false_positive" and latest[1]["author"] == "bob"
+    assert latest[1]["created_at"] <= utcnow()
+    with pytest.raises(MapreviewError, match="unknown review verdict 'maybe'"):
+        add_review(ws, "site", "v1", 1, "maybe", "ann")
+    with pytest.raises(MapreviewError, match="has no frame 9"):
+        add_review(ws, "site", "v1", 9, "true_positive", "ann")
+    with pytest.raises(MapreviewError, match="needs an author"):
+        add_review(ws, "site", "v1", 0, "true_positive", " ")
+
+
+def test_annotations_are_saved_updated_and_deleted(ws):
+    rev0 = annotations_revision(ws, "site", "v1")
+    a = save_annotation(ws, "site", "v1", Annotation(
+        kind="polygon", points=[[0, 0, 0], [2, 0, 0], [2, 1, 0]], title="moved shelf", author="ann",
+        category="moved object", camera={"position": [0, -3, 2], "look_at": [1, 0, 0], "up": [0, 0, 1]}))
+    rev1 = annotations_revision(ws, "site", "v1")
+    assert rev1 != rev0 and a.created_at is not None
+    (got,) = list_annotations(ws, "site", "v1")
+    assert got.title == "moved shelf" and got.status == "open" and got.camera["look_at"] == [1, 0, 0]
+    assert got.length_m == pytest.approx(2 + 1 + 5 ** 0.5)  # closed: back to the first point
+    got.status, got.note = "resolved", "fixed in the drawing"
+    save_annotation(ws, "site", "v1", got)
+    assert annotations_revision(ws, "site", "v1") != rev1
+    (again,) = list_annotations(ws, "site", "v1")
+    assert again.status == "resolved" and again.created_at == got.created_at and again.updated_at > a.created_at
+    assert list_annotations(ws, "site", "v1", status="open") == []
+    delete_annotation(ws, "site", "v1", again.annotation_id)
+    assert list_annotations(ws, "site", "v1") == []
+    with pytest.raises(MapreviewError, match="no annotation"):
+        delete_annotation(ws, "site", "v1", again.annotation_id)
+
+
+@pytest.mark.parametrize(("change", "message"), [
+    ({"kind": "circle"}, "unknown annotation kind"),
+    ({"status": "done"}, "unknown annotation status"),
+    ({"points": [[0, 0, 0]]}, "at least 2 points"),
+    ({"points": [[0, 0], [1, 1]]}, "of 3 coordinates"),
+    ({"kind": "measurement", "points": [[0, 0, 0], [1, 0, 0], [2, 0, 0]]}, "two points"),
+    ({"title": "  "}, "needs a title"),
+])
+def test_bad_annotations_are_refused_and_nothing_is_stored(ws, change, message):
+    fields = {"kind": "polyline", "points": [[0, 0, 0], [1, 0, 0]], "title": "t", "author": "ann"} | change
+    with pytest.raises(MapreviewError, match=message):
+        save_annotation(ws, "site", "v1", Annotation(**fields))
+    assert list_annotations(ws, "site", "v1") == []

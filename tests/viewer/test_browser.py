@@ -1,0 +1,172 @@
+"""The viewer in a real browser (headless chromium, software WebGL) on the demo site: the 3D
+canvas, a layer toggle, the frame inspector from a frustum click, stepping, a false-positive
+review, a click on the map to the frames that saw it, a polyline annotation drawn with scene
+clicks that survives a reload and shows in a second browser, and a GLB download.
+
+The tests run in order on one server (each step's screenshot is in the screenshots folder)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+from conftest import wait_for
+
+from backend.review import Annotation, list_annotations, save_annotation
+from perception.labels import Label
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def ui(ui_factory):
+    return ui_factory()
+
+
+def test_page_shows_the_map_in_a_3d_canvas(ui):
+    ui.settle(4)
+    img = ui.canvas_pixels("01-map")
+    # A map, not a blank canvas: many colours, the label colours among them.
+    assert img.std() > 20 and len(np.unique(img.reshape(-1, 3) // 16, axis=0)) > 50
+    floor_green = np.all(np.abs(img.astype(int) - (60, 180, 75)) < 40, axis=2).mean()
+    assert floor_green > 0.01
+    assert ui.session.loaded.view.site == "demo" and ui.session.loaded.view.version == "v1"
+
+
+def test_toggling_layers_changes_the_scene(ui):
+    before = ui.canvas_pixels("02-layers-on")
+    for name in ("mesh", "point cloud"):
+        ui.checkbox(name).click()
+    wait_for(lambda: not ui.session.layer_on["mesh"].value and not ui.session.layer_on["point cloud"].value,
+             5, "the layer switches to reach the server")
+    ui.settle(2)
+    after = ui.canvas_pixels("03-mesh-and-points-off")
+    changed = np.abs(before.astype(int) - after.astype(int)).max(axis=2) > 30
+    assert changed.mean() > 0.05  # the map's pixels are gone; the frustums and grid stay
+    for name in ("mesh", "point cloud"):
+        ui.checkbox(name).click()
+    wait_for(lambda: ui.session.layer_on["mesh"].value, 5, "the mesh back on")
+
+
+def _view_frustum(ui, idx):
+    """Put the browser's camera above and behind frame ``idx``, looking down (60 degrees) at the
+    centre of its frustum's image (which viser draws about 1.9 x its scale ahead of it)."""
+    f = ui.session.loaded.view.frame(idx)
+    R, c = f.world_from_cam[:3, :3], f.world_from_cam[:3, 3]
+    y = np.tan(np.arctan(f.height / (2 * f.K[1, 1])))
+    depth = ui.session.loaded.frustum_scale / np.cbrt(y * y * f.width / f.height / 3)
+    target = c + R[:, 2] * depth
+    ahead = R[:, 2] * np.array([1, 1, 0]) / np.linalg.norm(R[:2, 2])
+    ui.look(target - 0.6 * ahead + np.array([0, 0, 1.04]), target)
+
+
+def test_a_frustum_click_opens_the_frame_in_the_inspector(ui):
+    _view_frustum(ui, 20)
+    ui.canvas_pixels("04-behind-frame-20")
+    ui.click_canvas(0.5, 0.5)
+    wait_for(lambda: ui.session.inspector.current is not None and ui.session.inspector.current.idx == 20,
+             10, "frame 20 in the inspector")
+    ui.settle(1)
+    ui.page.screenshot(path=str(ui.shots / "05-frame-20-inspector.png"))
+    assert ui.page.get_by_text("Frame 20 ·").is_visible()
+    assert ui.page.get_by_role("cell", name="gap", exact=True).is_visible()
+
+
+def test_next_steps_to_the_following_frame(ui):
+    ui.button("next ▶").click()
+    wait_for(lambda: ui.session.inspector.current.idx == 21, 10, "frame 21 in the inspector")
+    wait_for(lambda: ui.page.get_by_text("Frame 21 ·").is_visible(), 10, "frame 21's details in the page")
+    ui.page.screenshot(path=str(ui.shots / "06-frame-21.png"))
+
+
+def test_a_false_positive_review_is_stored(ui, viewer_ws):
+    from backend.review import latest_reviews
+
+    ui.button("false positive").click()
+    review = wait_for(lambda: latest_reviews(viewer_ws, "demo", "v1").get(21), 10, "the review in the store")
+    assert review["verdict"] == "false_positive" and review["author"] == "tester"
+    wait_for(lambda: ui.page.get_by_text("Reviewed false positive by tester").is_visible(), 10, "the review shown")
+    ui.page.screenshot(path=str(ui.shots / "07-false-positive.png"))
+    ui.choose("Frames", "false positives")
+    wait_for(lambda: [f.idx for f in ui.session.inspector.frames] == [21], 10, "the false-positive filter")
+
+
+def _floor_view(ui):
+    """Look down at the floor beside frame 10's camera (half a metre to its left)."""
+    T = ui.session.loaded.view.frame(10).world_from_cam
+    c = (T[:3, 3] - 0.5 * T[:3, 0]) * np.array([1, 1, 0])
+    ui.look(c + np.array([0.0, -1.0, 3.0]), c)
+
+
+def test_a_map_click_lists_the_frames_that_saw_the_point(ui):
+    _floor_view(ui)
+    fx, fy, _ = ui.surface_spots(1)[0]
+    ui.click_canvas(fx, fy)
+    point, frames = wait_for(lambda: getattr(ui.session, "last_selection", None), 10, "a map selection")
+    assert len(frames) >= 2 and abs(point[2]) < 0.5
+    button = ui.button(f"Open frame {frames[0]}")
+    wait_for(button.is_visible, 10, "the list of frames")
+    ui.page.screenshot(path=str(ui.shots / "08-map-click.png"))
+    ui.choose("Frames", "all frames")
+    button.click()
+    wait_for(lambda: ui.session.inspector.current.idx == frames[0], 10, "the frame that saw it")
+    ui.page.screenshot(path=str(ui.shots / "09-frame-with-the-point.png"))
+
+
+def test_a_polyline_drawn_with_scene_clicks_persists(ui, ui_factory, viewer_ws):
+    ui.page.get_by_role("tab", name="Annotate").click()
+    ui.choose("Tool", "polyline")
+    wait_for(lambda: ui.session.annotate.drawing, 5, "the polyline tool")
+    _floor_view(ui)
+    spots = ui.surface_spots(3)
+    for i, (fx, fy, expected) in enumerate(spots):
+        ui.click_canvas(fx, fy)
+        wait_for(lambda n=i + 1: len(ui.session.annotate.points) == n, 10, f"point {i + 1} of the polyline")
+        # The browser's click ray hit the surface where the server expects it.
+        assert np.linalg.norm(ui.session.annotate.points[i] - expected) < 0.1
+    ui.fill("Title", "blocked route by the door")
+    ui.choose("Category", "blocked route")
+    wait_for(lambda: ui.session.annotate.title.value == "blocked route by the door", 5, "the title")
+    ui.page.screenshot(path=str(ui.shots / "10-drawing.png"))
+    ui.button("Save annotation").click()
+    (ann,) = wait_for(lambda: list_annotations(viewer_ws, "demo", "v1"), 10, "the annotation in the store")
+    assert ann.kind == "polyline" and ann.title == "blocked route by the door" and ann.author == "tester"
+    assert len(ann.points) == 3 and ann.category == "blocked route" and ann.camera is not None
+    assert 0.1 < ann.length_m < 20
+
+    ui.page.reload()
+    reloaded = wait_for(lambda: [s for s in ui.viewer.sessions.values() if s is not ui.session and s.loaded
+                                 and s.client.client_id > ui.session.client.client_id], 60, "the reloaded page")[-1]
+    wait_for(lambda: [a.title for a in reloaded.annotate.annotations] == ["blocked route by the door"], 10,
+             "the annotation after a reload")
+    ui.session = reloaded
+    ui.page.wait_for_selector("text=Cut above (m)", timeout=60_000)
+    ui.settle(2)
+    ui.canvas_pixels("11-after-reload")
+
+    other = ui_factory()  # a second browser (its own context: its own storage and camera)
+    assert [a.title for a in other.session.annotate.annotations] == ["blocked route by the door"]
+    other.canvas_pixels("12-second-browser")
+    # A change made elsewhere (another browser, another process) reaches it within a second.
+    save_annotation(viewer_ws, "demo", "v1", Annotation(kind="measurement", points=[[0, 0, 0], [1, 0, 0]],
+                                                          title="door width", author="other"))
+    wait_for(lambda: len(other.session.annotate.annotations) == 2, 1.5, "the new annotation in the other browser")
+
+
+def test_glb_download_loads_in_trimesh(ui, tmp_path):
+    ui.page.get_by_role("tab", name="Map").click()
+    for name in ("show other", "show wall", "show obstacle"):  # the download follows the label filter
+        ui.checkbox(name).click()
+    wait_for(lambda: ui.session.shown_labels == {Label.FLOOR}, 10, "the floor-only filter")
+    ui.page.get_by_text("Export", exact=True).click()
+    with ui.page.expect_download(timeout=60_000) as dl:
+        ui.button("Download GLB").click()
+    path = tmp_path / dl.value.suggested_filename
+    dl.value.save_as(path)
+    assert path.name == "demo-v1.glb"
+    scene = trimesh.load(path)
+    assert set(scene.graph.nodes_geometry) == {"floor"}
+    floor = scene.geometry["floor"].vertices
+    # Y up, metres: the floor lies at y = 0 and spans metres of the corridor in x and z.
+    assert abs(np.median(floor[:, 1])) < 0.05 and np.percentile(np.abs(floor[:, 1]), 90) < 0.1
+    assert np.ptp(floor[:, 0]) > 2 and np.ptp(floor[:, 2]) > 5

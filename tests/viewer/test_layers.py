@@ -1,0 +1,93 @@
+"""The viewer's geometry without a browser: level of detail, mesh simplification, colours,
+picking, surface snapping, freehand smoothing and the frame filters."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from backend.mapview import FrameInfo
+from perception.labels import LABEL_COLORS, Label
+from viewer.annotate import smooth_stroke
+from viewer.inspector import frame_filter
+from viewer.layers import decimate, nice_length, simplify_mesh, vertex_colors
+from viewer.picking import MeshPicker, project
+
+
+def _floor_grid(n: int, step: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
+    """An n x n vertex grid on z = 0 (step metres apart) and its 2 (n-1)^2 triangles."""
+    x, y = np.meshgrid(np.arange(n) * step, np.arange(n) * step)
+    xyz = np.c_[x.ravel(), y.ravel(), np.zeros(n * n)]
+    i = np.arange(n * n).reshape(n, n)[:-1, :-1].ravel()
+    faces = np.r_[np.c_[i, i + 1, i + n], np.c_[i + 1, i + n + 1, i + n]]
+    return xyz, faces
+
+
+def test_decimate_keeps_the_budget_and_covers_the_cloud():
+    rng = np.random.default_rng(0)
+    xyz = rng.uniform(0, [20, 5, 3], (300_000, 3))
+    pick = decimate(xyz, 50_000)
+    assert 40_000 < len(pick) <= 50_000  # within the budget, but not far under it
+    assert np.all(np.diff(pick) > 0)
+    # Evenly thinned: each 1 m slab along x keeps its share (5 %) of the points.
+    share = np.histogram(xyz[pick, 0], bins=20, range=(0, 20))[0] / len(pick)
+    assert np.allclose(share, 0.05, atol=0.01)
+    assert len(decimate(xyz[:1000], 50_000)) == 1000
+
+
+def test_simplify_mesh_keeps_the_surface_within_the_budget():
+    xyz, faces = _floor_grid(300)  # 90k vertices, 3 m x 3 m
+    keep, small = simplify_mesh(xyz, faces, 10_000)
+    assert len(keep) <= 10_000 and len(small) > 10_000
+    assert small.max() < len(keep) and np.all(small[:, 0] != small[:, 1])
+    # The simplified surface still covers the whole floor (its triangles add up to ~9 m2).
+    p = xyz[keep][small]
+    area = 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1).sum()
+    assert area == pytest.approx(2.99 ** 2, rel=0.05)
+
+
+def test_vertex_colors_by_label_and_confidence():
+    labels = np.array([Label.FLOOR, Label.WALL, Label.OBSTACLE], np.uint8)
+    rgb = np.zeros((3, 3), np.uint8)
+    by_label = vertex_colors("label", rgb, labels, np.ones(3))
+    assert [tuple(c) for c in by_label] == [LABEL_COLORS[Label.FLOOR], LABEL_COLORS[Label.WALL],
+                                            LABEL_COLORS[Label.OBSTACLE]]
+    conf = vertex_colors("confidence", rgb, labels, np.array([0.0, 0.5, 1.0]))
+    assert conf[0, 2] > conf[0, 1] and conf[2, 1] > conf[2, 2]  # viridis: dark blue -> yellow
+    with pytest.raises(ValueError, match="unknown colour mode"):
+        vertex_colors("height", rgb, labels, np.ones(3))
+
+
+def test_picking_hits_the_mesh_and_snaps_paths_onto_it():
+    xyz, faces = _floor_grid(101)  # 1 m x 1 m floor
+    xyz[:, 2] = 0.2 * xyz[:, 0]  # a ramp: z = 0.2 x
+    picker = MeshPicker(xyz, faces)
+    hit = picker.cast(np.array([0.5, 0.5, 2.0]), np.array([0.0, 0.0, -1.0]))
+    assert hit is not None and np.allclose(hit.point, [0.5, 0.5, 0.1], atol=1e-5)
+    assert np.linalg.norm(xyz[hit.vertex] - hit.point) < 0.01
+    assert picker.cast(np.array([5.0, 5.0, 2.0]), np.array([0.0, 0.0, -1.0])) is None
+    path = picker.snap_path(np.array([[0.1, 0.5, 0.0], [0.9, 0.5, 0.0]]), step_m=0.1)
+    assert len(path) == 9 and np.allclose(path[:, 2], 0.2 * path[:, 0], atol=1e-5)
+
+
+def test_project_and_the_frame_filters():
+    world_from_cam = np.eye(4)
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    assert project(np.array([0.2, 0.0, 2.0]), world_from_cam, K) == pytest.approx((370.0, 240.0))
+    assert project(np.array([0.0, 0.0, -1.0]), world_from_cam, K) is None
+    frames = [FrameInfo(0, None, 640, 480, True, verdicts={"gap": True, "dispersion": True, "depth": True, "fused": True}),
+              FrameInfo(1, None, 640, 480, True, verdicts={"gap": True, "dispersion": False, "depth": False,
+                                                           "fused": False}),
+              FrameInfo(2, None, 640, 480, False, "no matches")]
+    pick = lambda name, reviews={}: [f.idx for f in frame_filter(name, frames, reviews)]  # noqa: E731
+    assert pick("all frames") == [0, 1, 2] and pick("obstacle verdict") == [0]
+    assert pick("modules disagree") == [1] and pick("unregistered") == [2]
+    assert pick("false positives", {0: {"verdict": "false_positive"}, 1: {"verdict": "true_positive"}}) == [0]
+
+
+def test_smooth_stroke_and_nice_lengths():
+    stroke = np.array([[0.0, 0, 0], [1, 0, 0], [1, 1, 0]])
+    smooth = smooth_stroke(stroke)
+    assert np.allclose(smooth[0], stroke[0]) and np.allclose(smooth[-1], stroke[-1])
+    assert len(smooth) > 3 and np.linalg.norm(smooth - [1, 0, 0], axis=1).min() > 0.1  # the corner is cut
+    assert [nice_length(e) for e in (0.3, 4, 12, 70)] == [0.05, 0.5, 2.0, 10.0]

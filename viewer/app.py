@@ -1,0 +1,203 @@
+"""The viewer server: one viser server, one :class:`~viewer.session.Session` per browser, the
+maps they open (read once, shared read-only), and the annotation sync between browsers.
+
+The server is the store's writer while it runs (reviews, annotations); every write is its own
+short transaction, so a CLI job can still write between them. Annotations changed here reach the
+other browsers at once; changes from other processes are picked up by a poll of the store every
+``poll_s`` seconds.
+"""
+
+from __future__ import annotations
+
+import getpass
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import viser
+
+from backend.errors import MapreviewError
+from backend.mapview import MapView, list_versions, load_map_view, map_run
+from backend.plyio import PlyMap
+from backend.review import (
+    Annotation,
+    annotations_revision,
+    latest_reviews,
+    list_annotations,
+)
+from backend.workspace import Workspace
+from viewer.layers import simplify_mesh
+from viewer.session import Session
+
+log = logging.getLogger(__name__)
+
+#: Thumbnail width (pixels) on frustums and in the "frames that saw it" list.
+THUMB_WIDTH = 128
+
+
+@dataclass
+class LoadedMap:
+    """A version's map as the sessions share it: the view, the mesh browsers get, sizes for drawing."""
+
+    workspace: Workspace
+    view: MapView
+    bounds: tuple[np.ndarray, np.ndarray]  #: (3,) min and max corner, metres
+    point_size: float  #: metres
+    frustum_scale: float  #: metres
+    display: PlyMap | None  #: the mesh as browsers get it (vertex-clustered to the viewer's mesh budget)
+    display_vertex: np.ndarray  #: (M,) the map vertex each display vertex is
+    _thumbs: dict[int, np.ndarray] = field(default_factory=dict)
+
+    @classmethod
+    def read(cls, workspace: Workspace, site: str, version: str, mesh_budget: int) -> LoadedMap:
+        view = load_map_view(workspace, site, version)
+        mesh = view.mesh
+        centres = np.array([f.world_from_cam[:3, 3] for f in view.frames if f.world_from_cam is not None])
+        pts = [a for a in (mesh.xyz if mesh is not None else None, centres if len(centres) else None,
+                           view.sparse_xyz if len(view.sparse_xyz) else None) if a is not None and len(a)]
+        if not pts:
+            raise MapreviewError(f"{site}/{version} has nothing to show yet: run `mapreview process {site} {version}`")
+        allp = np.vstack(pts)
+        lo, hi = np.percentile(allp, 1, axis=0), np.percentile(allp, 99, axis=0)
+        extent = float(np.linalg.norm(hi - lo))
+        faces = mesh.faces if mesh is not None and mesh.faces is not None else np.zeros((0, 3), np.int32)
+        display, keep = None, np.zeros(0, np.int64)
+        if len(faces):
+            keep, small = simplify_mesh(mesh.xyz, faces, mesh_budget)
+            display = PlyMap(mesh.xyz[keep], mesh.rgb[keep], mesh.normals[keep], mesh.labels[keep],
+                             mesh.confidence[keep], small)
+        # viser sizes a frustum by its volume: its image lies about 1.9 x scale ahead for a 60-degree
+        # view; a third of the step between frames keeps neighbouring frustums apart.
+        step = float(np.median(np.linalg.norm(np.diff(centres, axis=0), axis=1))) if len(centres) > 1 else extent / 100
+        return cls(workspace, view, (lo, hi), point_size=1.5 * (view.voxel_m or extent / 500),
+                   frustum_scale=float(np.clip(step / 3, 0.02, 0.5)), display=display, display_vertex=keep)
+
+    def thumbnail(self, idx: int) -> np.ndarray:
+        """(h, THUMB_WIDTH, 3) uint8 RGB of a frame (grey when its image is unreadable)."""
+        if idx not in self._thumbs:
+            f = self.view.frame(idx)
+            img = cv2.imread(str(f.image), cv2.IMREAD_REDUCED_COLOR_2)
+            h = max(round(THUMB_WIDTH * f.height / max(f.width, 1)), 1)
+            self._thumbs[idx] = (np.full((h, THUMB_WIDTH, 3), 128, np.uint8) if img is None else
+                                 cv2.cvtColor(cv2.resize(img, (THUMB_WIDTH, h), interpolation=cv2.INTER_AREA),
+                                              cv2.COLOR_BGR2RGB))
+        return self._thumbs[idx]
+
+    def reviews(self) -> dict[int, dict]:
+        return latest_reviews(self.workspace, self.view.site, self.view.version)
+
+
+class Viewer:
+    """The viewer server on ``host:port``, opening ``site``/``version`` first; browsers get at most
+    ``point_budget`` points of a cloud and ``mesh_budget`` vertices of a mesh."""
+
+    def __init__(self, workspace: Workspace, *, host: str = "127.0.0.1", port: int = 8080, site: str | None = None,
+                 version: str | None = None, point_budget: int = 1_000_000, mesh_budget: int = 250_000,
+                 author: str | None = None, poll_s: float = 1.0):
+        self.workspace = workspace
+        versions = self.versions()
+        if not versions:
+            raise MapreviewError(f"{workspace.root}: no site with frames to show; run `mapreview demo`, or "
+                                 "`mapreview ingest` and `mapreview process` a drive first")
+        if site is not None and site not in versions:
+            raise MapreviewError(f"no site {site!r} in {workspace.root} (sites: {', '.join(versions)})")
+        site = site or next(iter(versions))
+        if version is not None and version not in versions[site]:
+            raise MapreviewError(f"no version {site}/{version} (versions: {', '.join(versions[site])})")
+        self.initial = (site, version or versions[site][-1])
+        self.point_budget = point_budget
+        #: Most vertices of the mesh sent to a browser (about twice as many faces).
+        self.mesh_budget = mesh_budget
+        #: The default cut height (m): above it the ceiling hides the map seen from above.
+        self.cut_height = 2.2
+        self.default_author = author or _user()
+        self.poll_s = poll_s
+        self._maps: dict[tuple[str, str], LoadedMap] = {}
+        self._lock = threading.Lock()
+        self.sessions: dict[int, Session] = {}
+        self._revisions: dict[tuple[str, str], tuple] = {}
+        self.server = viser.ViserServer(host=host, port=port, label="mapreview", verbose=False)
+        self.server.gui.configure_theme(control_width="large", dark_mode=False)
+        self.server.on_client_connect(self._connect)
+        self.server.on_client_disconnect(lambda c: self.sessions.pop(c.client_id, None))
+        self._stop = threading.Event()
+        self._poller = threading.Thread(target=self._poll, name="annotation-poll", daemon=True)
+        self._poller.start()
+
+    @property
+    def url(self) -> str:
+        host = self.server.get_host()
+        return f"http://{'localhost' if host in ('0.0.0.0', '127.0.0.1') else host}:{self.server.get_port()}"
+
+    def _connect(self, client: viser.ClientHandle) -> None:
+        self.sessions[client.client_id] = Session(self, client)
+
+    def versions(self) -> dict[str, list[str]]:
+        return list_versions(self.workspace)
+
+    def load(self, site: str, version: str) -> LoadedMap:
+        """The shared map of site/version, read again when it was fused again."""
+        with self._lock:
+            key = (site, version)
+            cached = self._maps.get(key)
+            if cached is None or cached.view.map_run != map_run(self.workspace, site, version):
+                cached = self._maps[key] = LoadedMap.read(self.workspace, site, version, self.mesh_budget)
+            return cached
+
+    def annotations(self, site: str, version: str) -> list[Annotation]:
+        return list_annotations(self.workspace, site, version)
+
+    def annotations_changed(self, site: str, version: str) -> None:
+        """Redraw the annotations in every browser showing site/version."""
+        try:
+            self._revisions[(site, version)] = annotations_revision(self.workspace, site, version)
+        except MapreviewError:
+            pass
+        for s in list(self.sessions.values()):
+            if s.loaded is not None and (s.loaded.view.site, s.loaded.view.version) == (site, version):
+                try:
+                    s.annotate.refresh()
+                except Exception as exc:  # noqa: BLE001 -- one browser's failure (e.g. it just left) must not stop the others
+                    log.warning("annotations not redrawn for client %s: %s", s.client.client_id, exc)
+
+    def _poll(self) -> None:
+        while not self._stop.wait(self.poll_s):
+            shown = {(s.loaded.view.site, s.loaded.view.version) for s in list(self.sessions.values()) if s.loaded}
+            for key in shown:
+                try:
+                    rev = annotations_revision(self.workspace, *key)
+                except MapreviewError as exc:  # the store is busy (a long write elsewhere) or gone: retry
+                    log.warning("annotation poll: %s", exc)
+                    continue
+                if self._revisions.get(key, rev) != rev:
+                    self.annotations_changed(*key)
+                self._revisions[key] = rev
+
+    def stop(self) -> None:
+        self._stop.set()
+        self.server.stop()
+
+
+def serve(workspace: Workspace, *, host: str = "127.0.0.1", port: int = 8080, site: str | None = None,
+          version: str | None = None, point_budget: int = 1_000_000) -> None:
+    """Serve the viewer until interrupted (Ctrl-C)."""
+    viewer = Viewer(workspace, host=host, port=port, site=site, version=version, point_budget=point_budget)
+    print(f"mapreview viewer: {viewer.url}  (site {viewer.initial[0]}, version {viewer.initial[1]}; Ctrl-C stops)",
+          flush=True)
+    try:
+        while True:
+            time.sleep(1.0)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        viewer.stop()
+
+
+def _user() -> str:
+    try:
+        return getpass.getuser()
+    except (KeyError, OSError):
+        return "reviewer"

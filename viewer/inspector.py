@@ -1,0 +1,193 @@
+"""The frame inspector: a frame's image with perception's overlay (floor mask, edge / depth / fused
+vanishing points, obstacle masks nearest first), each obstacle module's feature next to its
+decision boundary and its verdict, the fused verdict, and the review buttons that store a verdict
+with author and time. Frames are stepped with a slider, buttons or the arrow keys, through a
+filter (obstacle verdicts, modules that disagree, false positives, unregistered frames)."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import cv2
+import numpy as np
+import viser
+
+from backend.errors import MapreviewError
+from backend.mapview import MODULES, FrameInfo, frame_modules
+from backend.review import VERDICTS, add_review
+from viewer.picking import project
+
+if TYPE_CHECKING:
+    from viewer.session import Session
+
+FILTERS = ("all frames", "obstacle verdict", "modules disagree", "false positives", "unregistered")
+#: Width (pixels) of the image the inspector shows.
+IMAGE_WIDTH = 480
+
+
+def frame_filter(name: str, frames: list[FrameInfo], reviews: dict[int, dict]) -> list[FrameInfo]:
+    """The frames a filter keeps, in drive order."""
+    keep = {
+        "all frames": lambda f: True,
+        "obstacle verdict": lambda f: f.obstacle,
+        "modules disagree": lambda f: f.disagree,
+        "false positives": lambda f: reviews.get(f.idx, {}).get("verdict") == "false_positive",
+        "unregistered": lambda f: not f.registered,
+    }[name]
+    return [f for f in frames if keep(f)]
+
+
+def inspector_image(frame: FrameInfo, mark: np.ndarray | None = None, width: int = IMAGE_WIDTH) -> np.ndarray:
+    """(h, width, 3) uint8 RGB: the overlay (or the plain frame before perception), with a world
+    point ``mark`` (3,) drawn where the frame saw it."""
+    img = cv2.imread(str(frame.overlay)) if frame.overlay is not None else None
+    if img is None:
+        img = cv2.imread(str(frame.image))
+    if img is None:
+        img = np.full((frame.height, frame.width, 3), 60, np.uint8)
+        cv2.putText(img, "image missing", (10, 30), cv2.FONT_HERSHEY_SIMPLEX, 0.8, (255, 255, 255), 2)
+    scale = width / img.shape[1]
+    img = cv2.resize(img, (width, round(img.shape[0] * scale)), interpolation=cv2.INTER_AREA)
+    if mark is not None and frame.world_from_cam is not None:
+        uv = project(mark, frame.world_from_cam, frame.K)
+        if uv is not None:
+            s = width / frame.width
+            c = (round(uv[0] * s), round(uv[1] * s))
+            cv2.circle(img, c, 9, (255, 0, 255), 2, cv2.LINE_AA)
+            cv2.drawMarker(img, c, (255, 0, 255), cv2.MARKER_CROSS, 8, 1)
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def _verdict(v: bool | None) -> str:
+    return "–" if v is None else ("**obstacle**" if v else "free")
+
+
+class Inspector:
+    """The inspector panel of one session (docked left)."""
+
+    def __init__(self, session: Session):
+        self.session = session
+        gui = session.client.gui
+        self.frames: list[FrameInfo] = []
+        self.current: FrameInfo | None = None
+        self.panel = gui.add_panel()
+        with self.panel.add_tab("Frame inspector", viser.Icon.PHOTO):
+            self.filter = gui.add_dropdown("Frames", FILTERS)
+            self.slider = gui.add_slider("Frame", min=0, max=1, step=1, initial_value=0)
+            self.step = gui.add_button_group("Step", ("◀ prev", "next ▶"))
+            self.image = gui.add_image(np.full((IMAGE_WIDTH * 3 // 4, IMAGE_WIDTH, 3), 235, np.uint8), format="jpeg")
+            self.details = gui.add_markdown("Click a camera frustum, or pick a frame with the slider.")
+            self.view_button = gui.add_button("View from this frame", icon=viser.Icon.CAMERA)
+            self.verdict = gui.add_button_group("Review", ("true positive", "false positive", "wrong label"))
+            self.review_md = gui.add_markdown("")
+        self.panel.dock_left()
+        self.panel.set_width(IMAGE_WIDTH + 40)
+        self.filter.on_update(lambda _: self.refresh_frames())
+        self.slider.on_update(lambda _: self._slider_moved())
+        self.step.on_click(lambda e: self.step_by(-1 if e.target.value.startswith("◀") else 1))
+        self.view_button.on_click(lambda _: self.view_from_frame())
+        self.verdict.on_click(lambda e: self.review(VERDICTS[("true positive", "false positive", "wrong label")
+                                                             .index(e.target.value)]))
+        gui.add_command("Next frame", hotkey="arrowright").on_trigger(lambda _: self.step_by(1))
+        gui.add_command("Previous frame", hotkey="arrowleft").on_trigger(lambda _: self.step_by(-1))
+        self._syncing = False
+
+    # -- the frame list ------------------------------------------------------------------------------
+    def refresh_frames(self) -> None:
+        """Apply the filter to the loaded version's frames (keeps the current frame when it stays)."""
+        lm = self.session.loaded
+        if lm is None:
+            return
+        self.frames = frame_filter(self.filter.value, lm.view.frames, lm.reviews())
+        n = len(self.frames)
+        self._syncing = True
+        self.slider.max = max(n - 1, 1)
+        self.slider.disabled = n <= 1
+        self._syncing = False
+        if not n:
+            self.current = None
+            self.details.content = f"No frame matches “{self.filter.value}”."
+            return
+        keep = self.current if self.current is not None and self.current in self.frames else self.frames[0]
+        self.open(keep.idx)
+
+    def _slider_moved(self) -> None:
+        if not self._syncing and self.frames:
+            self.open(self.frames[min(int(self.slider.value), len(self.frames) - 1)].idx)
+
+    def step_by(self, delta: int) -> None:
+        if not self.frames:
+            return
+        pos = self.frames.index(self.current) if self.current in self.frames else 0
+        self.open(self.frames[int(np.clip(pos + delta, 0, len(self.frames) - 1))].idx)
+
+    # -- one frame ---------------------------------------------------------------------------------------
+    def open(self, idx: int, mark: np.ndarray | None = None) -> None:
+        """Show frame ``idx`` (with world point ``mark`` drawn on it, when given)."""
+        lm = self.session.loaded
+        frame = lm.view.frame(idx)
+        self.current = frame
+        if frame in self.frames:
+            self._syncing = True
+            self.slider.value = self.frames.index(frame)
+            self._syncing = False
+        self.image.image = inspector_image(frame, mark)
+        self.details.content = self._details(frame, frame_modules(self.session.viewer.workspace, lm.view.site,
+                                                                   lm.view.version, idx))
+        self._show_review(lm.reviews().get(idx))
+        self.panel.expand()
+
+    def _details(self, frame: FrameInfo, modules: dict[str, dict]) -> str:
+        b = self.session.loaded.view.boundaries
+        state = "registered" if frame.registered else f"**not registered**: {frame.unregistered_reason or '?'}"
+        lines = [f"**Frame {frame.idx}** · {frame.image.name} · {state}", ""]
+        if not modules:
+            return "\n".join(lines + ["Not perceived yet (`mapreview process`)."])
+        if "error" in modules.get("fused", {}).get("values", {}):
+            return "\n".join(lines + [f"Perception failed: {modules['fused']['values']['error']}"])
+        lines += ["| module | feature | boundary | verdict |", "|---|---|---|---|"]
+        for m in MODULES:
+            r = modules.get(m, {})
+            if m == "depth":
+                v = r.get("values", {})
+                feature = f"{v.get('candidates', 0)} candidates, {len(v.get('obstacles', []))} in the path"
+                bound = f"median depth {v['median_depth']:.2f}" if v.get("median_depth") is not None else "3D points"
+            else:
+                feature = f"{r['feature']:.3f}" if r.get("feature") is not None else "–"
+                bound = f"{b[m]['threshold']:.3f}" if m in b else "–"
+            lines.append(f"| {m} | {feature} | {bound} | {_verdict(r.get('verdict'))} |")
+        lines.append(f"| **fused** | | | {_verdict(modules.get('fused', {}).get('verdict'))} |")
+        vp = modules.get("vp", {}).get("values", {})
+        pts = ", ".join(f"{k} ({p[0]:.0f}, {p[1]:.0f})" for k in ("edge", "depth", "fused") if (p := vp.get(k)))
+        lines += ["", f"Vanishing points (analysis px): {pts or 'none'}",
+                  f"Floor: {modules.get('floor', {}).get('feature') or 0:.0%} of the image"]
+        return "\n".join(lines)
+
+    def _show_review(self, review: dict | None) -> None:
+        self.review_md.content = ("No review yet." if review is None else
+                                  f"Reviewed **{review['verdict'].replace('_', ' ')}** by {review['author']} "
+                                  f"at {review['created_at']:%Y-%m-%d %H:%M} UTC")
+
+    def review(self, verdict: str) -> None:
+        """Store a review verdict on the current frame, by the session's author."""
+        s = self.session
+        if self.current is None:
+            return
+        try:
+            add_review(s.viewer.workspace, s.loaded.view.site, s.loaded.view.version, self.current.idx, verdict,
+                       s.author.value)
+        except MapreviewError as exc:
+            s.notify("Review not stored", str(exc), error=True)
+            return
+        self._show_review(s.loaded.reviews().get(self.current.idx))
+        frustum = s._frustums.get(self.current.idx)
+        if frustum is not None and verdict == "false_positive":
+            frustum.color = (240, 150, 0)
+
+    def view_from_frame(self) -> None:
+        """Move the browser's camera to the current frame's pose and field of view."""
+        f = self.current
+        if f is None or f.world_from_cam is None:
+            return
+        R, c = f.world_from_cam[:3, :3], f.world_from_cam[:3, 3]
+        self.session.fly_to(c, c + R[:, 2], fov=float(2 * np.arctan(f.height / (2 * f.K[1, 1]))))

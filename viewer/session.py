@@ -1,0 +1,344 @@
+"""One browser's view of the map: its own scene (layers, colours, label filter, point budget),
+its own camera and selection, and the panels (map, frame inspector, annotations) that act on it.
+
+Everything a session draws goes to ``client.scene`` / ``client.gui``, so browsers never see each
+other's layers or selections; only annotations are shared, through the store (:mod:`.annotate`).
+"""
+
+from __future__ import annotations
+
+import io
+import tempfile
+import time
+import zipfile
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+import trimesh
+import viser
+
+from backend.errors import MapreviewError
+from backend.export import export_map
+from perception.labels import Label
+from reconstruction.fusion import MAP_LABELS
+from viewer.annotate import AnnotatePanel
+from viewer.inspector import Inspector
+from viewer.layers import (
+    COLOR_MODES,
+    LAYERS,
+    decimate,
+    label_mask,
+    legend_html,
+    nice_length,
+    vertex_colors,
+)
+from viewer.picking import MeshPicker
+
+if TYPE_CHECKING:
+    from viewer.app import LoadedMap, Viewer
+
+#: Frames listed for a clicked map point (the nearest in time to the first that saw it first).
+MAX_SEEN_LISTED = 8
+
+
+class Session:
+    """The state and panels of one connected browser."""
+
+    def __init__(self, viewer: Viewer, client: viser.ClientHandle):
+        self.viewer, self.client = viewer, client
+        self.loaded: LoadedMap | None = None
+        self._layers: dict[str, list] = {name: [] for name in LAYERS}
+        self._frustums: dict[int, object] = {}
+        self._selection: list = []
+        self._last_node_click = 0.0
+        self.picker, self.picker_vertex = MeshPicker(np.zeros((0, 3)), np.zeros((0, 3))), np.zeros(0, np.int64)
+        self._points_key: tuple | None = None
+        self._points_pick = np.zeros(0, np.int64)
+        self._points_shown = 0
+        gui = client.gui
+        client.scene.set_up_direction("+z")
+        self.author = gui.add_text("Your name", initial_value=viewer.default_author)
+        tabs = gui.add_tab_group()
+        with tabs.add_tab("Map", viser.Icon.MAP):
+            versions = viewer.versions()
+            sites = list(versions) or ["(none)"]
+            self.site = gui.add_dropdown("Site", sites, initial_value=viewer.initial[0] if viewer.initial[0] in versions
+                                         else sites[0])
+            self.version = gui.add_dropdown("Version", versions.get(self.site.value, ["(none)"]))
+            if viewer.initial[1] in self.version.options:
+                self.version.value = viewer.initial[1]
+            with gui.add_folder("Layers"):
+                self.layer_on = {name: gui.add_checkbox(name, initial_value=name != "sparse points") for name in LAYERS}
+                self.color = gui.add_dropdown("Colour by", COLOR_MODES, initial_value="label")
+                self.labels_on = {lab: gui.add_checkbox(f"show {lab.name.lower()}", initial_value=True)
+                                  for lab in MAP_LABELS}
+                self.cut = gui.add_slider("Cut above (m)", min=0.5, max=10.0, step=0.1,
+                                          initial_value=viewer.cut_height)
+                self.budget = gui.add_number("Point budget", initial_value=viewer.point_budget, min=1000,
+                                             max=5_000_000, step=1000)
+                gui.add_html(legend_html())
+                self.info = gui.add_markdown("")
+            self.selection_folder = gui.add_folder("Selection")
+            with self.selection_folder:
+                self.selection_md = gui.add_markdown("Click the map to see the frames that saw a point.")
+                self._seen_widgets: list = []
+            with gui.add_folder("Export", expand_by_default=False):
+                glb = gui.add_button("Download GLB", icon=viser.Icon.DOWNLOAD)
+                ply = gui.add_button("Download PLY", icon=viser.Icon.DOWNLOAD)
+                gui.add_markdown("The current version, with the labels shown.")
+        with tabs.add_tab("Annotate", viser.Icon.PENCIL):
+            self.annotate = AnnotatePanel(self)
+        self.inspector = Inspector(self)
+
+        self.site.on_update(lambda _: self._site_changed())
+        self.version.on_update(lambda _: self.open_version())
+        for name, box in self.layer_on.items():
+            box.on_update(lambda _, n=name: self._set_visible(n))
+        self.color.on_update(lambda _: self._draw_map())
+        for box in self.labels_on.values():
+            box.on_update(lambda _: self._draw_map())
+        self.budget.on_update(lambda _: self._draw_map())
+        self.cut.on_update(lambda _: self._draw_map())
+        glb.on_click(lambda _: self.download("glb"))
+        ply.on_click(lambda _: self.download("ply"))
+        client.scene.on_click()(self._on_scene_click)
+        self.open_version()
+
+    # -- versions -------------------------------------------------------------------------------
+    def _site_changed(self) -> None:
+        self.version.options = self.viewer.versions().get(self.site.value, ["(none)"])
+        self.open_version()
+
+    def open_version(self) -> None:
+        """Load the chosen site/version and draw every layer (keeps the camera when reloading)."""
+        site, version = self.site.value, self.version.value
+        try:
+            loaded = self.viewer.load(site, version)
+        except MapreviewError as exc:
+            self.notify("Cannot open the map", str(exc), error=True)
+            return
+        first = self.loaded is None
+        self.loaded = loaded
+        self.clear_selection()
+        with self.client.atomic():
+            self._draw_map()
+            self._draw_cameras()
+            self.annotate.refresh()
+        self.inspector.refresh_frames()
+        if first:
+            self.look_at_map()
+
+    @property
+    def shown_labels(self) -> set[Label]:
+        return {lab for lab, box in self.labels_on.items() if box.value}
+
+    def look_at_map(self) -> None:
+        """An oblique view of the whole map, from its long side, 50 degrees down."""
+        lo, hi = self.loaded.bounds
+        centre = (lo + hi) / 2
+        size = hi - lo
+        long_axis = int(np.argmax(size[:2]))
+        side = np.zeros(3)
+        side[1 - long_axis] = -1.0
+        distance = 1.1 * float(max(size[:2].max(), 1.0))
+        position = centre + distance * (np.cos(np.radians(50)) * side + np.array([0, 0, np.sin(np.radians(50))]))
+        self.fly_to(position, centre)
+
+    # -- layers ---------------------------------------------------------------------------------
+    def _replace(self, layer: str, handles: list) -> None:
+        for h in self._layers[layer]:
+            h.remove()
+        self._layers[layer] = handles
+        for h in handles:
+            h.visible = self.layer_on[layer].value
+
+    def _set_visible(self, layer: str) -> None:
+        for h in self._layers[layer]:
+            h.visible = self.layer_on[layer].value
+
+    def shown(self, labels: np.ndarray, xyz: np.ndarray) -> np.ndarray:
+        """(N,) bool: vertices with a label shown and below the cut height."""
+        return label_mask(labels, self.shown_labels) & (xyz[:, 2] <= float(self.cut.value))
+
+    def _draw_map(self) -> None:
+        """Mesh, point cloud, sparse points, grid and scale bar, in the colour, label filter and
+        cut height chosen."""
+        lm = self.loaded
+        if lm is None:
+            return
+        scene, view = self.client.scene, lm.view
+        mode = self.color.value
+        parts = []
+        disp = lm.display
+        self.picker, self.picker_vertex = MeshPicker(np.zeros((0, 3)), np.zeros((0, 3))), np.zeros(0, np.int64)
+        if disp is not None:
+            shown = self.shown(disp.labels, disp.xyz)
+            sub = disp.subset(shown)
+            # Clicks hit what this browser shows (not the hidden ceiling above the cut).
+            self.picker, self.picker_vertex = MeshPicker(sub.xyz, sub.faces), lm.display_vertex[np.flatnonzero(shown)]
+            if len(sub.faces):
+                colors = vertex_colors(mode, sub.rgb, sub.labels, sub.confidence)
+                tm = trimesh.Trimesh(sub.xyz, sub.faces, vertex_normals=sub.normals,
+                                     vertex_colors=np.c_[colors, np.full(len(colors), 255, np.uint8)], process=False)
+                parts.append(scene.add_mesh_trimesh("/map/mesh", tm))
+        self._replace("mesh", parts)
+        points = []
+        mesh = view.mesh
+        if mesh is not None and len(mesh.xyz):
+            key = (lm.view.map_run, frozenset(self.shown_labels), float(self.cut.value), int(self.budget.value))
+            if key != self._points_key:  # decimation takes seconds on a big map: not for a colour change
+                keep = np.flatnonzero(self.shown(mesh.labels, mesh.xyz))
+                self._points_key, self._points_pick = key, keep[decimate(mesh.xyz[keep], key[3])]
+                self._points_shown = len(keep)
+            pick = self._points_pick
+            # Thinned points grow (up to 5x) so that the cloud still looks closed.
+            size = lm.point_size * min(np.sqrt(self._points_shown / max(len(pick), 1)), 5.0)
+            colors = vertex_colors(mode, mesh.rgb[pick], mesh.labels[pick], mesh.confidence[pick])
+            far = float(np.abs(mesh.xyz).max())
+            points.append(scene.add_point_cloud(
+                "/map/points", mesh.xyz[pick], colors, point_size=float(size),
+                precision="float32" if far > 100 else "float16"))
+            self.info.content = (f"map: {len(mesh.xyz):,} vertices, {len(mesh.faces):,} faces; shown: "
+                                 f"{len(disp.faces):,} faces, {len(pick):,} points")
+        else:
+            self.info.content = "This version has no fused map yet (`mapreview process`)."
+        self._replace("point cloud", points)
+        sparse = []
+        if len(view.sparse_xyz):
+            sparse.append(scene.add_point_cloud("/map/sparse", view.sparse_xyz, view.sparse_rgb,
+                                                point_size=float(lm.point_size) * 2))
+        self._replace("sparse points", sparse)
+        self._draw_scale()
+
+    def _draw_scale(self) -> None:
+        lo, hi = self.loaded.bounds
+        length = nice_length(float(max(hi[0] - lo[0], hi[1] - lo[1])))
+        start = np.array([lo[0], lo[1] - 0.1 * length, 0.0])
+        bar = np.array([[start, start + [length, 0, 0]]])
+        self.client.scene.add_grid("/grid", width=float(hi[0] - lo[0]) + 2, height=float(hi[1] - lo[1]) + 2,
+                                   cell_size=0.5, section_size=1.0, plane="xy",
+                                   position=tuple(np.r_[(lo[:2] + hi[:2]) / 2, -0.002]))
+        self.client.scene.add_line_segments("/scale/bar", bar, (20, 20, 20), thickness=max(length / 40, 0.01))
+        text = f"{length:g} m" if length >= 1 else f"{length * 100:g} cm"
+        self.client.scene.add_label("/scale/label", text, position=tuple(start + [length / 2, -0.05 * length, 0]))
+
+    def _draw_cameras(self) -> None:
+        """The camera path and one frustum (with its thumbnail) per registered frame."""
+        lm, scene = self.loaded, self.client.scene
+        for h in self._frustums.values():
+            h.remove()
+        self._frustums = {}
+        registered = [f for f in lm.view.frames if f.world_from_cam is not None]
+        path = []
+        if len(registered) > 1:
+            c = np.array([f.world_from_cam[:3, 3] for f in registered])
+            path.append(scene.add_line_segments("/cameras/path", np.stack([c[:-1], c[1:]], axis=1),
+                                                (250, 160, 30), thickness=0.01))
+        self._replace("camera path", path)
+        reviews = lm.reviews()
+        for f in registered:
+            fy = f.K[1, 1]
+            colour = (230, 60, 50) if f.obstacle else (40, 40, 40)
+            if reviews.get(f.idx, {}).get("verdict") == "false_positive":
+                colour = (240, 150, 0)
+            h = scene.add_camera_frustum(
+                f"/cameras/frame-{f.idx}", fov=float(2 * np.arctan(f.height / (2 * fy))), aspect=f.width / f.height,
+                scale=lm.frustum_scale, color=colour, image=lm.thumbnail(f.idx), format="jpeg",
+                wxyz=viser.transforms.SO3.from_matrix(f.world_from_cam[:3, :3]).wxyz,
+                position=f.world_from_cam[:3, 3])
+            h.on_click(lambda _, i=f.idx: self._frustum_clicked(i))
+            self._frustums[f.idx] = h
+        self._layers["frustums"] = list(self._frustums.values())
+        self._set_visible("frustums")
+
+    def _frustum_clicked(self, idx: int) -> None:
+        if self.annotate.drawing:
+            return  # while drawing, a click places a point on the surface behind the frustum
+        self._last_node_click = time.monotonic()
+        self.inspector.open(idx)
+
+    # -- clicks on the map ------------------------------------------------------------------------
+    def _on_scene_click(self, event: viser.SceneClickEvent) -> None:
+        if time.monotonic() - self._last_node_click < 0.3 or self.loaded is None:
+            return  # the click opened a frame (its frustum was in front)
+        hit = self.picker.cast(np.asarray(event.ray_origin), np.asarray(event.ray_direction))
+        if self.annotate.drawing:
+            if hit is not None:
+                self.annotate.add_point(hit.point)
+            return
+        if hit is not None:
+            self.select(hit.point, int(self.picker_vertex[hit.vertex]))
+
+    def clear_selection(self) -> None:
+        for h in self._selection + self._seen_widgets:
+            h.remove()
+        self._selection, self._seen_widgets = [], []
+        self.selection_md.content = "Click the map to see the frames that saw a point."
+
+    def select(self, point: np.ndarray, vertex: int) -> list[int]:
+        """Mark a map point and list the frames that saw it; returns their indices."""
+        self.clear_selection()
+        lm = self.loaded
+        mesh = lm.view.mesh
+        frames = [int(i) for i in lm.view.frames_that_saw(vertex)]
+        self._selection.append(self.client.scene.add_icosphere(
+            "/selection", radius=lm.frustum_scale / 6, color=(255, 0, 255), position=tuple(point)))
+        label = Label(int(mesh.labels[vertex])).name.lower()
+        self.selection_md.content = (
+            f"**Point** ({point[0]:.2f}, {point[1]:.2f}, {point[2]:.2f}) m  \n"
+            f"label **{label}**, confidence {mesh.confidence[vertex]:.2f}  \n"
+            f"seen by {len(frames)} frame(s)" + (f"; the first {MAX_SEEN_LISTED}:" if len(frames) > MAX_SEEN_LISTED
+                                                  else (":" if frames else "")))
+        gui = self.client.gui
+        with self.selection_folder:
+            for idx in frames[:MAX_SEEN_LISTED]:
+                self._seen_widgets.append(gui.add_image(lm.thumbnail(idx), label=f"frame {idx}", format="jpeg"))
+                button = gui.add_button(f"Open frame {idx}")
+                button.on_click(lambda _, i=idx, p=point: self.inspector.open(i, mark=p))
+                self._seen_widgets.append(button)
+        self.last_selection = (point, frames)
+        return frames
+
+    # -- camera, export, messages ---------------------------------------------------------------------
+    def fly_to(self, position, look_at, up=(0.0, 0.0, 1.0), fov: float | None = None) -> None:
+        with self.client.atomic():
+            self.client.camera.up_direction = tuple(up)
+            self.client.camera.position = tuple(position)
+            self.client.camera.look_at = tuple(look_at)
+            if fov is not None:
+                self.client.camera.fov = fov
+
+    def camera_state(self) -> dict:
+        cam = self.client.camera
+        return {"position": [float(x) for x in cam.position], "look_at": [float(x) for x in cam.look_at],
+                "up": [float(x) for x in cam.up_direction]}
+
+    def download(self, fmt: str) -> None:
+        """Export the current version (labels shown) and send it to this browser."""
+        lm = self.loaded
+        if lm is None:
+            return
+        root = self.viewer.workspace.root / "exports" / "viewer"
+        root.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=root) as tmp:
+            out = Path(tmp) / f"{lm.view.site}-{lm.view.version}.{fmt}"
+            try:
+                files = export_map(self.viewer.workspace, lm.view.site, lm.view.version, fmt, out,
+                                   labels=self.shown_labels, root=root)
+            except MapreviewError as exc:
+                self.notify("Export failed", str(exc), error=True)
+                return
+            if fmt == "glb":
+                name, content = out.name, out.read_bytes()
+            else:
+                buf = io.BytesIO()
+                with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as z:
+                    for f in files:
+                        z.write(f, f.name)
+                name, content = out.with_suffix(".ply.zip").name, buf.getvalue()
+        self.client.send_file_download(name, content, save_immediately=True)
+
+    def notify(self, title: str, body: str, error: bool = False) -> None:
+        self.client.add_notification(title, body, auto_close_seconds=None if error else 4.0,
+                                     color="red" if error else None)
