@@ -119,6 +119,7 @@ class Viewer:
         self._lock = threading.Lock()
         self.sessions: dict[int, Session] = {}
         self._revisions: dict[tuple[str, str], tuple] = {}
+        self.load(*self.initial)  # read before the first browser comes, not while it waits
         self.server = viser.ViserServer(host=host, port=port, label="mapreview", verbose=False)
         self.server.gui.configure_theme(control_width="large", dark_mode=False)
         self.server.on_client_connect(self._connect)
