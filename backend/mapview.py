@@ -22,7 +22,7 @@ from reconstruction.sfm import camera_matrix
 MODULES = ("gap", "dispersion", "depth")
 
 
-@dataclass
+@dataclass(eq=False)  # compared by identity: its arrays make field-wise equality ambiguous
 class FrameInfo:
     """One frame of a version, as the inspector lists it."""
 
@@ -95,8 +95,7 @@ def list_versions(workspace: Workspace) -> dict[str, list[str]]:
 def load_map_view(workspace: Workspace, site: str, version: str) -> MapView:
     """Read site/version's map, frames, sparse points and perception verdicts."""
     store = workspace.store()
-    with store.reader() as con:
-        vid = store.require_version(con, site, version)
+    with store.version_reader(site, version) as (con, vid):
         frames = con.execute("SELECT idx, image_path, width, height, registered, unregistered_reason, cam_from_world, "
                              "camera_model, camera_params FROM frames WHERE version_id = ? ORDER BY idx",
                              [vid]).fetchall()
@@ -144,18 +143,14 @@ def load_map_view(workspace: Workspace, site: str, version: str) -> MapView:
 
 def map_run(workspace: Workspace, site: str, version: str) -> int | None:
     """The run id of the fuse stage that made site/version's map (None: no map yet)."""
-    store = workspace.store()
-    with store.reader() as con:
-        vid = store.require_version(con, site, version)
+    with workspace.store().version_reader(site, version) as (con, vid):
         row = con.execute("SELECT run_id FROM maps WHERE version_id = ?", [vid]).fetchone()
     return None if row is None else int(row[0])
 
 
 def frame_modules(workspace: Workspace, site: str, version: str, idx: int) -> dict[str, dict]:
     """Every module's stored result for one frame: module -> {"verdict", "feature", "values"}."""
-    store = workspace.store()
-    with store.reader() as con:
-        vid = store.require_version(con, site, version)
+    with workspace.store().version_reader(site, version) as (con, vid):
         rows = con.execute('SELECT module, verdict, feature, "values" FROM detections '
                            "WHERE version_id = ? AND frame_idx = ?", [vid, idx]).fetchall()
     return {m: {"verdict": v, "feature": f, "values": json.loads(x) if x else {}} for m, v, f, x in rows}

@@ -44,9 +44,7 @@ def add_review(workspace: Workspace, site: str, version: str, frame_idx: int, ve
 
 def latest_reviews(workspace: Workspace, site: str, version: str) -> dict[int, dict]:
     """frame index -> its latest review ``{"verdict", "author", "note", "created_at"}``."""
-    store = workspace.store()
-    with store.reader() as con:
-        vid = store.require_version(con, site, version)
+    with workspace.store().version_reader(site, version) as (con, vid):
         rows = con.execute("SELECT frame_idx, verdict, author, note, created_at FROM reviews WHERE version_id = ? "
                            "QUALIFY row_number() OVER (PARTITION BY frame_idx ORDER BY review_id DESC) = 1",
                            [vid]).fetchall()
@@ -134,9 +132,7 @@ def delete_annotation(workspace: Workspace, site: str, version: str, annotation_
 
 def list_annotations(workspace: Workspace, site: str, version: str, status: str | None = None) -> list[Annotation]:
     """The version's annotations (oldest first), optionally of one status."""
-    store = workspace.store()
-    with store.reader() as con:
-        vid = store.require_version(con, site, version)
+    with workspace.store().version_reader(site, version) as (con, vid):
         rows = con.execute("SELECT annotation_id, kind, points, title, note, status, category, author, camera, "
                            "created_at, updated_at FROM annotations WHERE version_id = ? AND deleted_at IS NULL "
                            "AND (? IS NULL OR status = ?) ORDER BY created_at, annotation_id",
@@ -148,9 +144,7 @@ def list_annotations(workspace: Workspace, site: str, version: str, status: str 
 
 def annotations_revision(workspace: Workspace, site: str, version: str) -> tuple:
     """A value that changes whenever an annotation of the version is added, changed or deleted."""
-    store = workspace.store()
-    with store.reader() as con:
-        vid = store.require_version(con, site, version)
+    with workspace.store().version_reader(site, version) as (con, vid):
         return tuple(con.execute("SELECT count(*), max(updated_at) FROM annotations WHERE version_id = ?",
                                  [vid]).fetchone())
 

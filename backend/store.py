@@ -86,6 +86,12 @@ class Store:
         finally:
             con.close()
 
+    @contextmanager
+    def version_reader(self, site: str, version: str) -> Iterator[tuple[duckdb.DuckDBPyConnection, int]]:
+        """A reading connection and the id of site/version (a clear error when it does not exist)."""
+        with self.reader() as con:
+            yield con, self.require_version(con, site, version)
+
     # -- schema ------------------------------------------------------------------------------
     def schema_version(self) -> int:
         """The schema version of the file (0 for a new or empty file)."""

@@ -6,6 +6,7 @@ camera it was drawn from; every browser on the same version redraws within a sec
 
 from __future__ import annotations
 
+import threading
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -52,6 +53,7 @@ class AnnotatePanel:
         self.annotations: list[Annotation] = []
         self._drawn: list = []
         self._preview: list = []
+        self._lock = threading.Lock()  # refreshes come from the GUI and from the viewer's poll
         self.tool = gui.add_dropdown("Tool", TOOLS)
         self.progress = gui.add_markdown("Pick a tool, then click the map to place points.")
         self.draw_buttons = gui.add_button_group("Drawing", ("undo point", "clear"))
@@ -162,7 +164,11 @@ class AnnotatePanel:
         s = self.session
         if s.loaded is None:
             return
-        everything = s.viewer.annotations(s.loaded.view.site, s.loaded.view.version)
+        with self._lock:
+            self._redraw(s.viewer.annotations(s.loaded.view.site, s.loaded.view.version))
+
+    def _redraw(self, everything: list[Annotation]) -> None:
+        s = self.session
         self.annotations = [a for a in everything if self.show.value in ("all", a.status)]
         for h in self._drawn:
             h.remove()

@@ -6,8 +6,15 @@ from __future__ import annotations
 import pytest
 
 from backend.errors import MapreviewError
-from backend.review import (Annotation, add_review, annotations_revision, delete_annotation, latest_reviews,
-                            list_annotations, save_annotation)
+from backend.review import (
+    Annotation,
+    add_review,
+    annotations_revision,
+    delete_annotation,
+    latest_reviews,
+    list_annotations,
+    save_annotation,
+)
 from backend.store import utcnow
 from backend.workspace import Workspace
 

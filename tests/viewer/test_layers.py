@@ -79,7 +79,7 @@ def test_project_and_the_frame_filters():
               FrameInfo(1, None, 640, 480, True, verdicts={"gap": True, "dispersion": False, "depth": False,
                                                            "fused": False}),
               FrameInfo(2, None, 640, 480, False, "no matches")]
-    pick = lambda name, reviews={}: [f.idx for f in frame_filter(name, frames, reviews)]  # noqa: E731
+    pick = lambda name, reviews={}: [f.idx for f in frame_filter(name, frames, reviews)]
     assert pick("all frames") == [0, 1, 2] and pick("obstacle verdict") == [0]
     assert pick("modules disagree") == [1] and pick("unregistered") == [2]
     assert pick("false positives", {0: {"verdict": "false_positive"}, 1: {"verdict": "true_positive"}}) == [0]
