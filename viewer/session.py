@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import io
 import tempfile
+import threading
 import time
 import zipfile
 from pathlib import Path
@@ -38,7 +39,7 @@ from viewer.picking import MeshPicker
 if TYPE_CHECKING:
     from viewer.app import LoadedMap, Viewer
 
-#: Frames listed for a clicked map point (the nearest in time to the first that saw it first).
+#: Frames listed with thumbnails for a clicked map point (the others are counted).
 MAX_SEEN_LISTED = 8
 
 
@@ -51,11 +52,15 @@ class Session:
         self._layers: dict[str, list] = {name: [] for name in LAYERS}
         self._frustums: dict[int, object] = {}
         self._selection: list = []
+        self._seen_widgets: list = []
+        #: The last map click: (point (3,), the frames that saw it), or None.
+        self.last_selection: tuple[np.ndarray, list[int]] | None = None
         self._last_node_click = 0.0
         self.picker, self.picker_vertex = MeshPicker(np.zeros((0, 3)), np.zeros((0, 3))), np.zeros(0, np.int64)
         self._points_key: tuple | None = None
         self._points_pick = np.zeros(0, np.int64)
         self._points_shown = 0
+        self._draw_lock = threading.Lock()
         gui = client.gui
         client.scene.set_up_direction("+z")
         self.author = gui.add_text("Your name", initial_value=viewer.default_author)
@@ -82,7 +87,6 @@ class Session:
             self.selection_folder = gui.add_folder("Selection")
             with self.selection_folder:
                 self.selection_md = gui.add_markdown("Click the map to see the frames that saw a point.")
-                self._seen_widgets: list = []
             with gui.add_folder("Export", expand_by_default=False):
                 glb = gui.add_button("Download GLB", icon=viser.Icon.DOWNLOAD)
                 ply = gui.add_button("Download PLY", icon=viser.Icon.DOWNLOAD)
@@ -163,7 +167,11 @@ class Session:
 
     def _draw_map(self) -> None:
         """Mesh, point cloud, sparse points, grid and scale bar, in the colour, label filter and
-        cut height chosen."""
+        cut height chosen (one redraw at a time: GUI callbacks run in parallel threads)."""
+        with self._draw_lock:
+            self._draw_map_now()
+
+    def _draw_map_now(self) -> None:
         lm = self.loaded
         if lm is None:
             return

@@ -102,7 +102,7 @@ def test_a_map_click_lists_the_frames_that_saw_the_point(ui):
     _floor_view(ui)
     fx, fy, _ = ui.surface_spots(1)[0]
     ui.click_canvas(fx, fy)
-    point, frames = wait_for(lambda: getattr(ui.session, "last_selection", None), 10, "a map selection")
+    point, frames = wait_for(lambda: ui.session.last_selection, 10, "a map selection")
     assert len(frames) >= 2 and abs(point[2]) < 0.5
     button = ui.button(f"Open frame {frames[0]}")
     wait_for(button.is_visible, 10, "the list of frames")
