@@ -132,8 +132,8 @@ class Ui:
         """``n`` canvas spots (fx, fy, world point) near the centre where the shown mesh is."""
         spots = []
         centres = np.array([f.world_from_cam[:3, 3] for f in self.session.loaded.view.frames if f.registered])
-        near = 4 * self.session.loaded.frustum_scale  # frustums catch clicks before the scene does
-        for fy in (0.5, 0.45, 0.55, 0.4, 0.6):
+        near = 2.5 * self.session.loaded.frustum_scale  # frustums catch clicks before the scene does
+        for fy in (0.5, 0.45, 0.55, 0.4, 0.6, 0.35, 0.65, 0.3, 0.7):
             for fx in (0.5, 0.45, 0.4, 0.35, 0.3, 0.25, 0.2):  # the control panel covers the right
                 origin, d = self.ray(fx, fy)
                 hit = self.session.picker.cast(origin, d)

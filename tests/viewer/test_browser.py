@@ -91,16 +91,24 @@ def test_a_false_positive_review_is_stored(ui, viewer_ws):
     wait_for(lambda: [f.idx for f in ui.session.inspector.frames] == [21], 10, "the false-positive filter")
 
 
-def _floor_view(ui):
-    """Look down at the floor beside frame 10's camera (half a metre to its left)."""
-    T = ui.session.loaded.view.frame(10).world_from_cam
-    c = (T[:3, 3] - 0.5 * T[:3, 0]) * np.array([1, 1, 0])
-    ui.look(c + np.array([0.0, -1.0, 3.0]), c)
+def _floor_spots(ui, n):
+    """Look down at the floor beside a frame's camera (half a metre to its side) and return
+    ``n`` canvas spots there that show the map (the drive's map differs from run to run: the
+    first of a few such views that has them)."""
+    for idx in (10, 16, 24, 32):
+        for side in (0.5, -0.5):
+            T = ui.session.loaded.view.frame(idx).world_from_cam
+            c = (T[:3, 3] - side * T[:3, 0]) * np.array([1, 1, 0])
+            ui.look(c + np.array([0.0, -1.0, 3.0]), c)
+            try:
+                return ui.surface_spots(n)
+            except AssertionError:
+                continue
+    raise AssertionError(f"no view beside the drive shows {n} spots of the map")
 
 
 def test_a_map_click_lists_the_frames_that_saw_the_point(ui):
-    _floor_view(ui)
-    fx, fy, _ = ui.surface_spots(1)[0]
+    fx, fy, _ = _floor_spots(ui, 1)[0]
     ui.click_canvas(fx, fy)
     point, frames = wait_for(lambda: ui.session.last_selection, 10, "a map selection")
     assert len(frames) >= 2 and abs(point[2]) < 0.5
@@ -117,8 +125,7 @@ def test_a_polyline_drawn_with_scene_clicks_persists(ui, ui_factory, viewer_ws):
     ui.page.get_by_role("tab", name="Annotate").click()
     ui.choose("Tool", "polyline")
     wait_for(lambda: ui.session.annotate.drawing, 5, "the polyline tool")
-    _floor_view(ui)
-    spots = ui.surface_spots(3)
+    spots = _floor_spots(ui, 3)
     for i, (fx, fy, expected) in enumerate(spots):
         ui.click_canvas(fx, fy)
         wait_for(lambda n=i + 1: len(ui.session.annotate.points) == n, 10, f"point {i + 1} of the polyline")
