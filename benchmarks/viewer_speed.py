@@ -1,7 +1,7 @@
 """The viewer's timings on a workspace's map, in headless chromium (software WebGL) on this machine.
 
     .venv/bin/python benchmarks/viewer_speed.py WORKSPACE [--site demo --version v1]
-        [--point-budget 1000000] [--clicks 20] [--json PATH] [--screenshots DIR]
+        [--point-budget 1000000] [--mesh-budget 250000] [--clicks 20] [--json PATH] [--screenshots DIR]
 
 Reports: the map's first load on the server (PLY, simplification), the session's build for one
 browser (scene and panels), the page ready (from navigation until the 3D canvas shows the map),
@@ -37,6 +37,7 @@ def main() -> None:
     parser.add_argument("--site", default="demo")
     parser.add_argument("--version", default="v1")
     parser.add_argument("--point-budget", type=int, default=1_000_000)
+    parser.add_argument("--mesh-budget", type=int, default=250_000)
     parser.add_argument("--clicks", type=int, default=20)
     parser.add_argument("--port", type=int, default=8097)
     parser.add_argument("--json", type=Path)
@@ -45,7 +46,7 @@ def main() -> None:
     ws = Workspace(args.workspace.resolve())
 
     c = time.perf_counter()
-    LoadedMap.read(ws, args.site, args.version, 250_000)
+    LoadedMap.read(ws, args.site, args.version, args.mesh_budget)
     load_s = time.perf_counter() - c
     build: list[float] = []
 
@@ -55,7 +56,8 @@ def main() -> None:
             self.sessions[client.client_id] = Session(self, client)
             build.append(time.perf_counter() - c)
 
-    viewer = TimedViewer(ws, port=args.port, site=args.site, version=args.version, point_budget=args.point_budget)
+    viewer = TimedViewer(ws, port=args.port, site=args.site, version=args.version, point_budget=args.point_budget,
+                         mesh_budget=args.mesh_budget)
     shots = args.screenshots
     if shots:
         shots.mkdir(parents=True, exist_ok=True)
