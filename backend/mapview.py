@@ -36,7 +36,6 @@ class FrameInfo:
     K: np.ndarray | None = None  #: (3, 3) pixels, at the frame's size
     overlay: Path | None = None  #: perception's overlay image (absolute), None when not perceived
     verdicts: dict[str, bool | None] = field(default_factory=dict)  #: gap, dispersion, depth, fused
-    features: dict[str, float | None] = field(default_factory=dict)  #: gap and dispersion features
 
     @property
     def obstacle(self) -> bool:
@@ -55,24 +54,23 @@ class MapView:
 
     site: str
     version: str
-    version_id: int
-    folder: Path
     frames: list[FrameInfo]
     mesh: PlyMap | None
     seen_ptr: np.ndarray  #: (V + 1,) int64: vertex i was seen by seen_frames[ptr[i]:ptr[i+1]]
     seen_frames: np.ndarray  #: frame indices
     sparse_xyz: np.ndarray  #: (P, 3) float32, metres
     sparse_rgb: np.ndarray  #: (P, 3) uint8
-    alignment: dict
     boundaries: dict[str, dict]  #: module -> {"weight", "bias", "threshold", "source"}
     voxel_m: float | None  #: the fusion's voxel size; None before the fuse stage
     map_run: int | None  #: the fuse run that made the map
 
+    def __post_init__(self) -> None:
+        self._by_idx = {f.idx: f for f in self.frames}
+
     def frame(self, idx: int) -> FrameInfo:
-        for f in self.frames:
-            if f.idx == idx:
-                return f
-        raise MapreviewError(f"{self.site}/{self.version} has no frame {idx}")
+        if idx not in self._by_idx:
+            raise MapreviewError(f"{self.site}/{self.version} has no frame {idx}")
+        return self._by_idx[idx]
 
     def frames_that_saw(self, vertex: int) -> np.ndarray:
         """The frame indices (sorted) that saw map vertex ``vertex``."""
@@ -99,17 +97,16 @@ def load_map_view(workspace: Workspace, site: str, version: str) -> MapView:
         frames = con.execute("SELECT idx, image_path, width, height, registered, unregistered_reason, cam_from_world, "
                              "camera_model, camera_params FROM frames WHERE version_id = ? ORDER BY idx",
                              [vid]).fetchall()
-        det = con.execute("SELECT frame_idx, module, verdict, feature, artifact FROM detections WHERE version_id = ?",
+        det = con.execute("SELECT frame_idx, module, verdict, artifact FROM detections WHERE version_id = ?",
                           [vid]).fetchall()
         row = con.execute("SELECT mesh_path, seen_path, voxel_m, run_id FROM maps WHERE version_id = ?", [vid]).fetchone()
-        rec = con.execute("SELECT alignment FROM reconstructions WHERE version_id = ?", [vid]).fetchone()
         sparse = con.execute("SELECT x, y, z, r, g, b FROM sparse_points WHERE version_id = ? ORDER BY point_id",
                              [vid]).fetchnumpy()
         perceive = store.last_run(con, site, version, "perceive")
     folder = workspace.version_dir(site, version)
     by_frame: dict[int, dict] = {}
-    for idx, module, verdict, feature, artifact in det:
-        by_frame.setdefault(idx, {})[module] = (verdict, feature, artifact)
+    for idx, module, verdict, artifact in det:
+        by_frame.setdefault(idx, {})[module] = (verdict, artifact)
     infos = []
     for idx, image, w, h, registered, reason, pose, model, params in frames:
         info = FrameInfo(idx, folder / image, w, h, bool(registered), reason)
@@ -120,9 +117,8 @@ def load_map_view(workspace: Workspace, site: str, version: str) -> MapView:
             info.K = camera_matrix(model, params)
         d = by_frame.get(idx, {})
         info.verdicts = {m: d[m][0] for m in (*MODULES, "fused") if m in d}
-        info.features = {m: d[m][1] for m in ("gap", "dispersion") if m in d}
-        if d.get("fused", (None, None, None))[2]:
-            info.overlay = folder / d["fused"][2]
+        if d.get("fused", (None, None))[1]:
+            info.overlay = folder / d["fused"][1]
         infos.append(info)
     mesh, ptr, seen = None, np.zeros(1, np.int64), np.zeros(0, np.int32)
     if row is not None:
@@ -135,10 +131,10 @@ def load_map_view(workspace: Workspace, site: str, version: str) -> MapView:
         b = obstacles.get(m)
         if b:
             boundaries[m] = {**b, "threshold": -b["bias"] / b["weight"]}
-    return MapView(site, version, vid, folder, infos, mesh, ptr, seen,
+    return MapView(site, version, infos, mesh, ptr, seen,
                    np.c_[sparse["x"], sparse["y"], sparse["z"]].astype(np.float32),
                    np.c_[sparse["r"], sparse["g"], sparse["b"]].astype(np.uint8),
-                   json.loads(rec[0]) if rec else {}, boundaries, row[2] if row else None, row[3] if row else None)
+                   boundaries, row[2] if row else None, row[3] if row else None)
 
 
 def map_run(workspace: Workspace, site: str, version: str) -> int | None:

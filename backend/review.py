@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 import uuid
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from datetime import datetime
 
 import numpy as np
@@ -74,7 +74,7 @@ class Annotation:
             raise MapreviewError(f"unknown annotation kind {self.kind!r}; choose one of {', '.join(KINDS)}")
         if self.status not in STATUSES:
             raise MapreviewError(f"unknown annotation status {self.status!r}; choose one of {', '.join(STATUSES)}")
-        least = {"polygon": 3, "measurement": 2}.get(self.kind, 2)
+        least = 3 if self.kind == "polygon" else 2
         if self.kind == "measurement" and len(self.points) != 2:
             raise MapreviewError(f"a measurement has two points, not {len(self.points)}")
         if len(self.points) < least or any(len(p) != 3 for p in self.points):
@@ -87,10 +87,13 @@ class Annotation:
     @property
     def length_m(self) -> float:
         """Length of the line through the points (closed for a polygon), metres."""
-        p = np.asarray(self.points, float)
-        if self.kind == "polygon":
-            p = np.vstack([p, p[:1]])
-        return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
+        return path_length(np.asarray(self.points, float), closed=self.kind == "polygon")
+
+
+def path_length(points: np.ndarray, closed: bool = False) -> float:
+    """Length (metres) of the line through (N, 3) points, back to the first when ``closed``."""
+    p = np.vstack([points, points[:1]]) if closed else points
+    return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
 
 
 def save_annotation(workspace: Workspace, site: str, version: str, ann: Annotation) -> Annotation:
@@ -121,11 +124,12 @@ def save_annotation(workspace: Workspace, site: str, version: str, ann: Annotati
 def delete_annotation(workspace: Workspace, site: str, version: str, annotation_id: str) -> None:
     """Mark an annotation deleted (it stays in the store, out of every list)."""
     store = workspace.store()
+    now = utcnow()
     with store.transaction() as con:
         vid = store.require_version(con, site, version)
         n = con.execute("UPDATE annotations SET deleted_at = ?, updated_at = ? WHERE annotation_id = ? "
                         "AND version_id = ? AND deleted_at IS NULL RETURNING 1",
-                        [utcnow(), utcnow(), annotation_id, vid]).fetchall()
+                        [now, now, annotation_id, vid]).fetchall()
         if not n:
             raise MapreviewError(f"{site}/{version} has no annotation {annotation_id}")
 
@@ -147,11 +151,3 @@ def annotations_revision(workspace: Workspace, site: str, version: str) -> tuple
     with workspace.store().version_reader(site, version) as (con, vid):
         return tuple(con.execute("SELECT count(*), max(updated_at) FROM annotations WHERE version_id = ?",
                                  [vid]).fetchone())
-
-
-def annotation_dict(ann: Annotation) -> dict:
-    """An annotation as JSON types (times as ISO strings)."""
-    d = asdict(ann)
-    for k in ("created_at", "updated_at"):
-        d[k] = d[k].isoformat(timespec="seconds") if d[k] else None
-    return d

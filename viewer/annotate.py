@@ -18,6 +18,7 @@ from backend.review import (
     STATUSES,
     Annotation,
     delete_annotation,
+    path_length,
     save_annotation,
 )
 
@@ -123,7 +124,7 @@ class AnnotatePanel:
         n = len(self.points)
         text = f"{self.tool.value}: {n} point(s)" if self.drawing else "Pick a tool, then click the map to place points."
         if len(p) >= 2:
-            length = float(np.linalg.norm(np.diff(np.vstack([p, p[:1]]) if closed else p, axis=0), axis=1).sum())
+            length = path_length(p, closed)
             text += f", **{length:.2f} m**" + (" (distance)" if self.tool.value == "measurement" else " long")
         if self.editing is not None:
             text += f"  \nreshaping “{self.editing.title}”"

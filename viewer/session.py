@@ -58,6 +58,7 @@ class Session:
         self._last_node_click = 0.0
         self.picker, self.picker_vertex = MeshPicker(np.zeros((0, 3)), np.zeros((0, 3))), np.zeros(0, np.int64)
         self._points_key: tuple | None = None
+        self._picker_key: tuple | None = None
         self._points_pick = np.zeros(0, np.int64)
         self._points_shown = 0
         self._draw_lock = threading.Lock()
@@ -175,26 +176,32 @@ class Session:
         lm = self.loaded
         if lm is None:
             return
-        scene, view = self.client.scene, lm.view
+        scene, view, disp = self.client.scene, lm.view, lm.display
         mode = self.color.value
         parts = []
-        disp = lm.display
-        self.picker, self.picker_vertex = MeshPicker(np.zeros((0, 3)), np.zeros((0, 3))), np.zeros(0, np.int64)
+        shown_key = (lm.view.map_run, frozenset(self.shown_labels), float(self.cut.value))
+        sub = None
         if disp is not None:
             shown = self.shown(disp.labels, disp.xyz)
             sub = disp.subset(shown)
+        if shown_key != self._picker_key:  # a colour change keeps the picker (its BVH takes ~0.3 s)
             # Clicks hit what this browser shows (not the hidden ceiling above the cut).
-            self.picker, self.picker_vertex = MeshPicker(sub.xyz, sub.faces), lm.display_vertex[np.flatnonzero(shown)]
-            if len(sub.faces):
-                colors = vertex_colors(mode, sub.rgb, sub.labels, sub.confidence)
-                tm = trimesh.Trimesh(sub.xyz, sub.faces, vertex_normals=sub.normals,
-                                     vertex_colors=np.c_[colors, np.full(len(colors), 255, np.uint8)], process=False)
-                parts.append(scene.add_mesh_trimesh("/map/mesh", tm))
+            self._picker_key = shown_key
+            if sub is None:
+                self.picker, self.picker_vertex = MeshPicker(np.zeros((0, 3)), np.zeros((0, 3))), np.zeros(0, np.int64)
+            else:
+                self.picker = MeshPicker(sub.xyz, sub.faces)
+                self.picker_vertex = lm.display_vertex[np.flatnonzero(shown)]
+        if sub is not None and len(sub.faces):
+            colors = vertex_colors(mode, sub.rgb, sub.labels, sub.confidence)
+            tm = trimesh.Trimesh(sub.xyz, sub.faces, vertex_normals=sub.normals,
+                                 vertex_colors=np.c_[colors, np.full(len(colors), 255, np.uint8)], process=False)
+            parts.append(scene.add_mesh_trimesh("/map/mesh", tm))
         self._replace("mesh", parts)
         points = []
         mesh = view.mesh
         if mesh is not None and len(mesh.xyz):
-            key = (lm.view.map_run, frozenset(self.shown_labels), float(self.cut.value), int(self.budget.value))
+            key = (*shown_key, int(self.budget.value))
             if key != self._points_key:  # decimation takes seconds on a big map: not for a colour change
                 keep = np.flatnonzero(self.shown(mesh.labels, mesh.xyz))
                 self._points_key, self._points_pick = key, keep[decimate(mesh.xyz[keep], key[3])]
