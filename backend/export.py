@@ -125,6 +125,26 @@ def _frame_entry(row: tuple, frame_from_map: np.ndarray) -> dict:
             "world_from_cam": world_from_cam.tolist(), "camera_axes": "OpenCV (x right, y down, z forward)"}
 
 
+def matte_mesh(xyz: np.ndarray, faces: np.ndarray, normals: np.ndarray, rgb: np.ndarray):
+    """A vertex-coloured trimesh with a matte, non-metallic, double-sided glTF material.
+
+    ``xyz`` / ``normals`` (N, 3) in the frame the caller wants, ``faces`` (F, 3) vertex indices,
+    ``rgb`` (N, 3) uint8 sRGB, written linear as glTF's ``COLOR_0`` asks (else readers show the
+    colours washed out). Without a material, glTF readers (three.js, BIM tools) use the format's
+    default, fully metallic, which shows a scanned map black under plain lights; double-sided so a
+    wall seen from behind (a map looked at from outside) is still drawn.
+    """
+    import trimesh
+    from trimesh.visual.material import PBRMaterial
+
+    visual = trimesh.visual.TextureVisuals(material=PBRMaterial(
+        baseColorFactor=[255, 255, 255, 255], metallicFactor=0.0, roughnessFactor=1.0, doubleSided=True))
+    c = np.asarray(rgb, np.float32) / 255
+    linear = np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+    visual.vertex_attributes["color"] = np.c_[np.round(linear * 255).astype(np.uint8), np.full(len(c), 255, np.uint8)]
+    return trimesh.Trimesh(xyz, faces, vertex_normals=normals, visual=visual, process=False)
+
+
 def _write_glb(out: Path, mesh: PlyMap, keep: set[Label], info: dict) -> None:
     import trimesh
 
@@ -142,9 +162,7 @@ def _write_glb(out: Path, mesh: PlyMap, keep: set[Label], info: dict) -> None:
         if not len(faces):
             continue
         used, inverse = np.unique(faces, return_inverse=True)
-        colors = np.c_[mesh.rgb[used], np.full(len(used), 255, np.uint8)]
-        part = trimesh.Trimesh(xyz[used], inverse.reshape(-1, 3), vertex_normals=normals[used],
-                               vertex_colors=colors, process=False)
+        part = matte_mesh(xyz[used], inverse.reshape(-1, 3), normals[used], mesh.rgb[used])
         name = label.name.lower()
         part.metadata = {"label": name, "label_id": int(label), "label_color": list(LABEL_COLORS[label]),
                          "mean_confidence": float(mesh.confidence[used].mean())}

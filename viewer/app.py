@@ -20,6 +20,7 @@ import numpy as np
 import viser
 
 from backend.errors import MapreviewError
+from backend.export import matte_mesh
 from backend.mapview import MapView, list_versions, load_map_view, map_run
 from backend.plyio import PlyMap
 from backend.review import (
@@ -29,7 +30,9 @@ from backend.review import (
     list_annotations,
 )
 from backend.workspace import Workspace
-from viewer.layers import simplify_mesh
+from perception.labels import Label
+from reconstruction.fusion import MAP_LABELS
+from viewer.layers import decimate, label_mask, simplify_mesh, vertex_colors
 from viewer.session import Session
 
 log = logging.getLogger(__name__)
@@ -50,6 +53,8 @@ class LoadedMap:
     display: PlyMap | None  #: the mesh as browsers get it (vertex-clustered to the viewer's mesh budget)
     display_vertex: np.ndarray  #: (M,) the map vertex each display vertex is
     _thumbs: dict[int, np.ndarray] = field(default_factory=dict)
+    _cache: dict[tuple, object] = field(default_factory=dict)
+    _memo_lock: threading.Lock = field(default_factory=threading.Lock)
 
     @classmethod
     def read(cls, workspace: Workspace, site: str, version: str, mesh_budget: int) -> LoadedMap:
@@ -86,6 +91,43 @@ class LoadedMap:
                                               cv2.COLOR_BGR2RGB))
         return self._thumbs[idx]
 
+    def _memo(self, key: tuple, make):
+        """``make()`` once per key for all sessions (the last few answers are kept)."""
+        with self._memo_lock:
+            if key not in self._cache:
+                if len(self._cache) >= 16:
+                    self._cache.pop(next(iter(self._cache)))
+                self._cache[key] = make()
+            return self._cache[key]
+
+    def shown(self, labels: frozenset[Label], cut_m: float, xyz: np.ndarray, vertex_labels: np.ndarray) -> np.ndarray:
+        """(N,) bool: vertices with a label in ``labels`` and at most ``cut_m`` metres high."""
+        return label_mask(vertex_labels, set(labels)) & (xyz[:, 2] <= cut_m)
+
+    def cloud(self, labels: frozenset[Label], cut_m: float, budget: int) -> tuple[np.ndarray, int]:
+        """The point cloud a browser gets: (P,) indices of the map's vertices shown (see
+        :meth:`shown`), voxel-decimated to at most ``budget`` points, and how many were shown
+        (decimating takes seconds on a big map)."""
+        def make():
+            mesh = self.view.mesh
+            keep = np.flatnonzero(self.shown(labels, cut_m, mesh.xyz, mesh.labels))
+            return keep[decimate(mesh.xyz[keep], budget)], len(keep)
+
+        return self._memo(("cloud", labels, float(cut_m), int(budget)), make)
+
+    def mesh_glb(self, labels: frozenset[Label], cut_m: float, mode: str) -> bytes | None:
+        """The display mesh's shown part (see :meth:`shown`) as GLB bytes, coloured by ``mode``
+        (:data:`~viewer.layers.COLOR_MODES`); None when no face is shown."""
+        def make():
+            disp = self.display
+            sub = disp.subset(self.shown(labels, cut_m, disp.xyz, disp.labels))
+            if not len(sub.faces):
+                return None
+            tm = matte_mesh(sub.xyz, sub.faces, sub.normals, vertex_colors(mode, sub.rgb, sub.labels, sub.confidence))
+            return tm.export(file_type="glb")
+
+        return None if self.display is None else self._memo(("mesh", labels, float(cut_m), mode), make)
+
     def reviews(self) -> dict[int, dict]:
         return latest_reviews(self.workspace, self.view.site, self.view.version)
 
@@ -96,7 +138,7 @@ class Viewer:
 
     def __init__(self, workspace: Workspace, *, host: str = "127.0.0.1", port: int = 8080, site: str | None = None,
                  version: str | None = None, point_budget: int = 1_000_000, mesh_budget: int = 250_000,
-                 author: str | None = None, poll_s: float = 1.0):
+                 author: str | None = None, poll_s: float = 1.0, cut_height: float = 2.2):
         self.workspace = workspace
         versions = self.versions()
         if not versions:
@@ -112,14 +154,19 @@ class Viewer:
         #: Most vertices of the mesh sent to a browser (about twice as many faces).
         self.mesh_budget = mesh_budget
         #: The default cut height (m): above it the ceiling hides the map seen from above.
-        self.cut_height = 2.2
+        self.cut_height = cut_height
         self.default_author = author or _user()
         self.poll_s = poll_s
         self._maps: dict[tuple[str, str], LoadedMap] = {}
         self._lock = threading.Lock()
         self.sessions: dict[int, Session] = {}
         self._revisions: dict[tuple[str, str], tuple] = {}
-        self.load(*self.initial)  # read before the first browser comes, not while it waits
+        first = self.load(*self.initial)  # read before the first browser comes, not while it waits
+        if first.view.mesh is not None and len(first.view.mesh.xyz):  # what a browser gets first
+            first.cloud(frozenset(MAP_LABELS), self.cut_height, point_budget)
+            first.mesh_glb(frozenset(MAP_LABELS), self.cut_height, "label")
+        for f in first.view.frames:
+            first.thumbnail(f.idx)
         self.server = viser.ViserServer(host=host, port=port, label="mapreview", verbose=False)
         self.server.gui.configure_theme(control_width="large", dark_mode=False)
         self.server.on_client_connect(self._connect)

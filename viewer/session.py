@@ -16,7 +16,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
-import trimesh
 import viser
 
 from backend.errors import MapreviewError
@@ -28,8 +27,6 @@ from viewer.inspector import Inspector
 from viewer.layers import (
     COLOR_MODES,
     LAYERS,
-    decimate,
-    label_mask,
     legend_html,
     nice_length,
     vertex_colors,
@@ -57,13 +54,16 @@ class Session:
         self.last_selection: tuple[np.ndarray, list[int]] | None = None
         self._last_node_click = 0.0
         self.picker, self.picker_vertex = MeshPicker(np.zeros((0, 3)), np.zeros((0, 3))), np.zeros(0, np.int64)
-        self._points_key: tuple | None = None
         self._picker_key: tuple | None = None
         self._points_pick = np.zeros(0, np.int64)
-        self._points_shown = 0
         self._draw_lock = threading.Lock()
         gui = client.gui
         client.scene.set_up_direction("+z")
+        # No shadows: a fixed "sun" casts nothing meaningful indoors, and each shadow cascade draws the whole
+        # mesh again (three more draws of it per frame: seconds per frame in a software renderer).
+        client.scene.configure_default_lights(enabled=True, cast_shadow=False)
+        client.scene.configure_environment_map(hdri=None)
+        client.scene.add_light_hemisphere("/light", sky_color=(255, 255, 255), ground_color=(150, 150, 150), intensity=1.0)
         self.author = gui.add_text("Your name", initial_value=viewer.default_author)
         tabs = gui.add_tab_group()
         with tabs.add_tab("Map", viser.Icon.MAP):
@@ -164,7 +164,7 @@ class Session:
 
     def shown(self, labels: np.ndarray, xyz: np.ndarray) -> np.ndarray:
         """(N,) bool: vertices with a label shown and below the cut height."""
-        return label_mask(labels, self.shown_labels) & (xyz[:, 2] <= float(self.cut.value))
+        return self.loaded.shown(frozenset(self.shown_labels), float(self.cut.value), xyz, labels)
 
     def _draw_map(self) -> None:
         """Mesh, point cloud, sparse points, grid and scale bar, in the colour, label filter and
@@ -180,35 +180,27 @@ class Session:
         mode = self.color.value
         parts = []
         shown_key = (lm.view.map_run, frozenset(self.shown_labels), float(self.cut.value))
-        sub = None
-        if disp is not None:
-            shown = self.shown(disp.labels, disp.xyz)
-            sub = disp.subset(shown)
         if shown_key != self._picker_key:  # a colour change keeps the picker (its BVH takes ~0.3 s)
             # Clicks hit what this browser shows (not the hidden ceiling above the cut).
             self._picker_key = shown_key
-            if sub is None:
+            if disp is None:
                 self.picker, self.picker_vertex = MeshPicker(np.zeros((0, 3)), np.zeros((0, 3))), np.zeros(0, np.int64)
             else:
+                shown = self.shown(disp.labels, disp.xyz)
+                sub = disp.subset(shown)
                 self.picker = MeshPicker(sub.xyz, sub.faces)
                 self.picker_vertex = lm.display_vertex[np.flatnonzero(shown)]
-        if sub is not None and len(sub.faces):
-            colors = vertex_colors(mode, sub.rgb, sub.labels, sub.confidence)
-            tm = trimesh.Trimesh(sub.xyz, sub.faces, vertex_normals=sub.normals,
-                                 vertex_colors=np.c_[colors, np.full(len(colors), 255, np.uint8)], process=False)
-            parts.append(scene.add_mesh_trimesh("/map/mesh", tm))
+        glb = lm.mesh_glb(shown_key[1], shown_key[2], mode)
+        if glb is not None:
+            parts.append(scene.add_glb("/map/mesh", glb, cast_shadow=False, receive_shadow=False))
         self._replace("mesh", parts)
         points = []
         mesh = view.mesh
         if mesh is not None and len(mesh.xyz):
-            key = (*shown_key, int(self.budget.value))
-            if key != self._points_key:  # decimation takes seconds on a big map: not for a colour change
-                keep = np.flatnonzero(self.shown(mesh.labels, mesh.xyz))
-                self._points_key, self._points_pick = key, keep[decimate(mesh.xyz[keep], key[3])]
-                self._points_shown = len(keep)
-            pick = self._points_pick
+            pick, passed = lm.cloud(shown_key[1], shown_key[2], int(self.budget.value))
+            self._points_pick = pick
             # Thinned points grow (up to 5x) so that the cloud still looks closed.
-            size = lm.point_size * min(np.sqrt(self._points_shown / max(len(pick), 1)), 5.0)
+            size = lm.point_size * min(np.sqrt(passed / max(len(pick), 1)), 5.0)
             colors = vertex_colors(mode, mesh.rgb[pick], mesh.labels[pick], mesh.confidence[pick])
             far = float(np.abs(mesh.xyz).max())
             points.append(scene.add_point_cloud(

@@ -12,7 +12,7 @@ import pytest
 
 from backend.cli import main
 from backend.errors import MapreviewError
-from backend.export import export_map
+from backend.export import export_map, matte_mesh
 from backend.workspace import Workspace
 
 
@@ -128,3 +128,19 @@ def test_depth_stage_with_a_depth_anything_model(fused_ws, tmp_path):
         rows = con.execute("SELECT depth_path, width, height FROM depth_maps").fetchall()
     depth = read_depth_png(Workspace(fused_ws).version_dir("s", "v1") / rows[0][0])
     assert depth.shape == (rows[0][2], rows[0][1]) and np.nanmin(depth) > 0
+
+
+def test_matte_mesh_is_a_non_metallic_double_sided_glb_with_linear_vertex_colours():
+    xyz = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], float)
+    rgb = np.array([[255, 0, 0], [128, 128, 128], [0, 0, 0]], np.uint8)
+    glb = matte_mesh(xyz, np.array([[0, 1, 2]]), np.tile([0.0, 0.0, 1.0], (3, 1)), rgb).export(file_type="glb")
+    n = int.from_bytes(glb[12:16], "little")
+    tree = json.loads(glb[20:20 + n])
+    (material,) = tree["materials"]
+    assert material["pbrMetallicRoughness"]["metallicFactor"] == 0.0  # glTF's default, 1, renders it black
+    assert material["pbrMetallicRoughness"]["roughnessFactor"] == 1.0 and material["doubleSided"] is True
+    colour = tree["accessors"][tree["meshes"][0]["primitives"][0]["attributes"]["COLOR_0"]]
+    view = tree["bufferViews"][colour["bufferView"]]
+    start = 20 + n + 8 + view.get("byteOffset", 0) + colour.get("byteOffset", 0)
+    values = np.frombuffer(glb[start:start + 12], np.uint8).reshape(3, 4)
+    assert values[:, :3].tolist() == [[255, 0, 0], [55, 55, 55], [0, 0, 0]]  # sRGB 128 is linear 0.216
