@@ -15,11 +15,12 @@ they are computed.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import shutil
 import time
-import uuid
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -28,7 +29,7 @@ import duckdb
 import numpy as np
 
 from backend.errors import MapreviewError
-from backend.stage import Stage, StageContext, config_dict, is_current
+from backend.stage import Stage, StageContext, config_dict, is_current, run_folder
 from backend.workers import process_map
 from reconstruction.depth import (
     StereoConfig,
@@ -116,12 +117,26 @@ def _sweep_frame(job: dict) -> dict:
     return {"idx": job["idx"]}
 
 
+def _resumable(work: Callable[[dict], dict]) -> Callable[[dict], dict]:
+    """A frame job whose finished result is kept as ``cache/frame-IDX.json``: a resumed run reads it
+    instead of working again (an error is not kept: it is tried again)."""
+    @functools.wraps(work)
+    def run(job: dict) -> dict:
+        done = Path(job["cache"]) / f"frame-{job['idx']}.json"
+        if done.exists():
+            return json.loads(done.read_text())
+        result = work(job)
+        if "error" not in result:
+            done.write_text(json.dumps(result))
+        return result
+
+    return run
+
+
+@_resumable
 def _finish_frame(job: dict) -> dict:
     """Pass 2: consistency with the neighbours' raw depths, hole filling; the final PNGs."""
     cache, idx = Path(job["cache"]), job["idx"]
-    done = cache / f"frame-{idx}.json"
-    if done.exists():
-        return json.loads(done.read_text())
     t0 = time.perf_counter()
     cfg = StereoConfig(**job["stereo"])
     raw = np.load(cache / f"raw-{idx}.npz")
@@ -139,7 +154,6 @@ def _finish_frame(job: dict) -> dict:
         depth, conf = fill_planar(depth, conf, rgb, np.asarray(job["K"]), cfg)
     result = _write(cache, idx, depth, conf, float(raw["seconds"]) + time.perf_counter() - t0, job["unit"])
     result["stereo_valid"] = stereo_valid
-    done.write_text(json.dumps(result))
     return result
 
 
@@ -153,12 +167,10 @@ def _load_model(model: str) -> None:
     _model = DepthAnythingV2(model)
 
 
+@_resumable
 def _model_frame(job: dict) -> dict:
     """Depth Anything V2 on one frame, fitted to its SfM points."""
     cache, idx = Path(job["cache"]), job["idx"]
-    done = cache / f"frame-{idx}.json"
-    if done.exists():
-        return json.loads(done.read_text())
     t0 = time.perf_counter()
     try:
         _, rgb = _grey(job["path"], tuple(job["size"]))
@@ -170,9 +182,7 @@ def _model_frame(job: dict) -> dict:
     if depth is None:
         return {"idx": idx, "error": f"too few SfM points ({len(uvz)}) to scale the model's depth"}
     conf = np.where(np.isfinite(depth), 0.5, 0).astype(np.float32)
-    result = _write(cache, idx, depth, conf, time.perf_counter() - t0, job["unit"])
-    done.write_text(json.dumps(result))
-    return result
+    return _write(cache, idx, depth, conf, time.perf_counter() - t0, job["unit"])
 
 
 def _write(cache: Path, idx: int, depth: np.ndarray, conf: np.ndarray, seconds: float, unit: float) -> dict:
@@ -195,7 +205,7 @@ def run(ctx: StageContext) -> dict:
     with store.reader() as con:
         vid = store.require_version(con, ctx.site, ctx.version)
         pose_run = store.last_run(con, ctx.site, ctx.version, "pose")
-        rec = con.execute("SELECT alignment FROM reconstructions WHERE version_id = ?", [vid]).fetchone()
+        metric = store.is_metric(con, vid)
         rows = con.execute("SELECT idx, image_path, cam_from_world, camera_model, camera_params, width, height "
                            "FROM frames WHERE version_id = ? AND registered ORDER BY idx", [vid]).fetchall()
         seen = con.execute("SELECT t.frame_idx, t.u, t.v, p.x, p.y, p.z FROM point_tracks t JOIN sparse_points p "
@@ -223,7 +233,6 @@ def run(ctx: StageContext) -> dict:
     if not known:
         raise MapreviewError(f"{ctx.site}/{ctx.version}: no frame saw enough SfM points to bound its depth")
     fallback = (float(np.median([r[0] for r in known])), float(np.median([r[1] for r in known])))
-    metric = rec is not None and json.loads(rec[0]).get("scale_source") not in (None, "none")
     all_z = np.concatenate([p[:, 2] for p in points.values()])
     unit = depth_unit(metric, float(np.median(all_z[all_z > 0])))
 
@@ -279,29 +288,25 @@ def run(ctx: StageContext) -> dict:
     if not ok:
         raise MapreviewError(f"{ctx.site}/{ctx.version}: no frame got a depth map (first: {failed[min(failed)]})")
 
-    files = f"maps-{uuid.uuid4().hex[:8]}"
-    staging = root / files
-    staging.mkdir()
-    for i in ok:
-        for kind in ("depth.png", "conf.png"):
-            shutil.copy2(cache / f"frame-{i}.{kind}", staging / f"frame-{i}.{kind}")
-
-    def write(con: duckdb.DuckDBPyConnection, run_id: int) -> None:
-        con.execute("DELETE FROM depth_maps WHERE version_id = ?", [vid])
-        con.executemany("INSERT INTO depth_maps VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)", [
-            (vid, i, run_id, f"{DEPTH_DIR}/{files}/frame-{i}.depth.png", unit, f"{DEPTH_DIR}/{files}/frame-{i}.conf.png",
-             size[0], size[1], np.asarray(base[i]["K"]).ravel().tolist(), r["valid"], r["median_m"])
-            for i, r in sorted(ok.items())])
-
     summary = {"frames": len(poses), "with_depth": len(ok), "failed": len(failed), "backend": cfg.backend, "unit": unit,
                "size": list(size), "valid_fraction": float(np.mean([r["valid"] for r in ok.values()])),
                "seconds_per_frame": float(np.mean([r["seconds"] for r in ok.values()]))}
     if cfg.backend == "plane-sweep":
         summary["stereo_valid_fraction"] = float(np.mean([r["stereo_valid"] for r in ok.values()]))
-    ctx.commit(write, summary)
-    for old in root.iterdir():  # after the commit: older runs' files and this run's cache
-        if old.name != files:
-            shutil.rmtree(old, ignore_errors=True)
+    with run_folder(root, "maps-") as folder:
+        for i in ok:
+            for kind in ("depth.png", "conf.png"):
+                shutil.copy2(cache / f"frame-{i}.{kind}", folder / f"frame-{i}.{kind}")
+        files = f"{DEPTH_DIR}/{folder.name}"
+
+        def write(con: duckdb.DuckDBPyConnection, run_id: int) -> None:
+            con.execute("DELETE FROM depth_maps WHERE version_id = ?", [vid])
+            con.executemany("INSERT INTO depth_maps VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)", [
+                (vid, i, run_id, f"{files}/frame-{i}.depth.png", unit, f"{files}/frame-{i}.conf.png",
+                 size[0], size[1], np.asarray(base[i]["K"]).ravel().tolist(), r["valid"], r["median_m"])
+                for i, r in sorted(ok.items())])
+
+        ctx.commit(write, summary)
     return summary
 
 

@@ -12,9 +12,7 @@ the map's geometry decides walls, ceiling and what stands on the floor
 from __future__ import annotations
 
 import json
-import shutil
 import time
-import uuid
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -25,7 +23,7 @@ import numpy as np
 from backend.depth import read_depth_png
 from backend.errors import MapreviewError
 from backend.plyio import write_ply
-from backend.stage import Stage, StageContext, is_current
+from backend.stage import Stage, StageContext, is_current, run_folder
 from perception.labels import Label
 from reconstruction.frames import FrameSourceError, decode_image
 from reconstruction.fusion import (
@@ -86,7 +84,7 @@ def run(ctx: StageContext) -> dict:
     store = ctx.store
     with store.reader() as con:
         vid = store.require_version(con, ctx.site, ctx.version)
-        rec = con.execute("SELECT alignment FROM reconstructions WHERE version_id = ?", [vid]).fetchone()
+        metric = store.is_metric(con, vid)
         rows = con.execute(
             "SELECT f.idx, f.image_path, f.cam_from_world, d.depth_path, d.depth_unit, d.confidence_path, d.width, "
             "d.height, d.K, "
@@ -95,7 +93,6 @@ def run(ctx: StageContext) -> dict:
             "AND det.module = 'floor' WHERE f.version_id = ? AND f.registered ORDER BY f.idx", [vid]).fetchall()
     if not rows:
         raise MapreviewError(f"{ctx.site}/{ctx.version} has no depth maps; run the depth stage first")
-    metric = rec is not None and json.loads(rec[0]).get("scale_source") not in (None, "none")
     frames, notes = load_frames(ctx.version_dir, rows, with_labels=True)
     for n in notes:
         ctx.note(n)
@@ -127,17 +124,6 @@ def run(ctx: StageContext) -> dict:
     finally:
         bar.close()
 
-    folder = f"{MAP_PREFIX}{uuid.uuid4().hex[:8]}"
-    out = ctx.version_dir / folder
-    out.mkdir(parents=True)
-    try:
-        attributes = (fused.vertices, fused.vertex_colors, fused.vertex_normals, labels.labels, labels.confidence)
-        write_ply(out / "mesh.ply", *attributes, fused.faces)
-        write_ply(out / "points.ply", *attributes)
-        np.savez_compressed(out / "seen.npz", ptr=labels.frame_ptr, frames=labels.frame_idx)
-    except BaseException:
-        shutil.rmtree(out, ignore_errors=True)
-        raise
     counts = {Label(int(k)).name.lower(): int(v) for k, v in zip(*np.unique(labels.labels, return_counts=True))}
     n = len(frames)
     summary = {"frames": n, "voxel_m": voxel, "trunc_m": fused.trunc_m, "median_depth_m": median, "metric": metric,
@@ -146,22 +132,21 @@ def run(ctx: StageContext) -> dict:
                "labels": counts, "ms_per_frame_integrate": 1000 * fused.seconds["integrate"] / n,
                "seconds_extract": fused.seconds["extract"], "seconds_labels": label_seconds,
                "labelled_frames": labelled}
+    with run_folder(ctx.version_dir, MAP_PREFIX, stale=lambda p: p.name.startswith(MAP_PREFIX)) as out:
+        attributes = (fused.vertices, fused.vertex_colors, fused.vertex_normals, labels.labels, labels.confidence)
+        write_ply(out / "mesh.ply", *attributes, fused.faces)
+        write_ply(out / "points.ply", *attributes)
+        np.savez_compressed(out / "seen.npz", ptr=labels.frame_ptr, frames=labels.frame_idx)
+        folder = out.name
 
-    def write(con: duckdb.DuckDBPyConnection, run_id: int) -> None:
-        con.execute("DELETE FROM maps WHERE version_id = ?", [vid])
-        con.execute("INSERT INTO maps VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                    [vid, run_id, voxel, fused.trunc_m, n, len(fused.vertices), len(fused.faces), len(fused.vertices),
-                     f"{folder}/mesh.ply", f"{folder}/points.ply", f"{folder}/seen.npz", json.dumps(counts),
-                     json.dumps(summary)])
+        def write(con: duckdb.DuckDBPyConnection, run_id: int) -> None:
+            con.execute("DELETE FROM maps WHERE version_id = ?", [vid])
+            con.execute("INSERT INTO maps VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                        [vid, run_id, voxel, fused.trunc_m, n, len(fused.vertices), len(fused.faces),
+                         len(fused.vertices), f"{folder}/mesh.ply", f"{folder}/points.ply", f"{folder}/seen.npz",
+                         json.dumps(counts), json.dumps(summary)])
 
-    try:
         ctx.commit(write, summary)
-    except BaseException:
-        shutil.rmtree(out, ignore_errors=True)
-        raise
-    for old in map_dirs(ctx.version_dir):
-        if old.name != folder:
-            shutil.rmtree(old, ignore_errors=True)
     return summary
 
 

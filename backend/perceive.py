@@ -24,7 +24,6 @@ from __future__ import annotations
 import hashlib
 import json
 import shutil
-import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -35,7 +34,7 @@ import numpy as np
 from backend.depth import read_depth_png
 from backend.errors import MapreviewError
 from backend.perception_pool import perceiver, perception_map
-from backend.stage import Stage, StageContext, config_dict, is_current
+from backend.stage import Stage, StageContext, config_dict, is_current, run_folder
 from perception.depth import SceneHint
 from perception.image import PerceptionError
 from perception.overlay import draw_overlay
@@ -194,7 +193,7 @@ def run(ctx: StageContext) -> dict:
         vid = store.require_version(con, ctx.site, ctx.version)
         rows = con.execute("SELECT idx, image_path, registered, cam_from_world, camera_model, camera_params "
                            "FROM frames WHERE version_id = ? ORDER BY idx", [vid]).fetchall()
-        rec = con.execute("SELECT alignment FROM reconstructions WHERE version_id = ?", [vid]).fetchone()
+        metric = store.is_metric(con, vid)
         depth_run = ctx.store.last_run(con, ctx.site, ctx.version, "depth")
         depth_of = {i: (p, u) for i, p, u in con.execute(
             "SELECT frame_idx, depth_path, depth_unit FROM depth_maps WHERE version_id = ?", [vid]).fetchall()
@@ -204,7 +203,6 @@ def run(ctx: StageContext) -> dict:
                            [vid]).fetchnumpy()
     if not rows:
         raise MapreviewError(f"{ctx.site}/{ctx.version} has no frames; ingest a drive first")
-    metric = rec is not None and json.loads(rec[0]).get("scale_source") not in (None, "none")
     out_root = ctx.version_dir / PERCEPTION_DIR
     out_dir = out_root / f"cache-{_key(cfg, depth_run['run_id'] if depth_run and depth_of else None)}"
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -231,40 +229,36 @@ def run(ctx: StageContext) -> dict:
         ctx.note(f"frame {i} not perceived: {err}")
     if len(failed) == len(results):
         raise MapreviewError(f"{ctx.site}/{ctx.version}: no frame could be perceived (first: {failed[min(failed)]})")
-    # This run's files go to a new folder the store rows point to; older ones go after the commit.
-    files = f"frames-{uuid.uuid4().hex[:8]}"
-    staging = out_root / files
-    staging.mkdir()
-    for i, r in results.items():
-        if "error" not in r:
-            for kind in ("labels.png", "overlay.jpg"):
-                shutil.copy2(out_dir / f"frame-{i}.{kind}", staging / f"frame-{i}.{kind}")
-
-    def write(con: duckdb.DuckDBPyConnection, run_id: int) -> None:
-        con.execute("DELETE FROM detections WHERE version_id = ?", [vid])
-        values = []
-        for i, r in sorted(results.items()):
-            if "error" in r:
-                values.append((vid, i, "fused", run_id, None, None, json.dumps({"error": r["error"]}), None))
-                continue
-            for module, (verdict, feature, extra) in r["modules"].items():
-                artifact = {"floor": f"{PERCEPTION_DIR}/{files}/frame-{i}.labels.png",
-                            "fused": f"{PERCEPTION_DIR}/{files}/frame-{i}.overlay.jpg"}.get(module)
-                extra = extra | ({"timings": r["timings"], "analysis_shape": r["analysis_shape"], "scale": r["scale"]}
-                                 if module == "fused" else {})
-                values.append((vid, i, module, run_id, verdict, feature, json.dumps(extra), artifact))
-        con.executemany("INSERT INTO detections VALUES (?, ?, ?, ?, ?, ?, ?, ?)", values)
-
     ok = [r for r in results.values() if "error" not in r]
     verdicts = {m: sum(bool(r["modules"][m][0]) for r in ok) for m in ("gap", "dispersion", "depth", "fused")}
     seconds = [sum(r["timings"].values()) for r in ok]
     summary = {"frames": len(results), "perceived": len(ok), "failed": len(failed), "obstacle_frames": verdicts,
                "seconds_per_frame": float(np.mean(seconds)), "posed_hints": sum(
                    bool(j["hint"]) for j in jobs)}
-    ctx.commit(write, summary)
-    for old in out_root.iterdir():  # after the commit: older runs' files and this run's cache
-        if old.name != files:
-            shutil.rmtree(old, ignore_errors=True)
+    # This run's files go to a new folder the store rows point to; older ones go after the commit.
+    with run_folder(out_root, "frames-") as folder:
+        for i, r in results.items():
+            if "error" not in r:
+                for kind in ("labels.png", "overlay.jpg"):
+                    shutil.copy2(out_dir / f"frame-{i}.{kind}", folder / f"frame-{i}.{kind}")
+        files = f"{PERCEPTION_DIR}/{folder.name}"
+
+        def write(con: duckdb.DuckDBPyConnection, run_id: int) -> None:
+            con.execute("DELETE FROM detections WHERE version_id = ?", [vid])
+            values = []
+            for i, r in sorted(results.items()):
+                if "error" in r:
+                    values.append((vid, i, "fused", run_id, None, None, json.dumps({"error": r["error"]}), None))
+                    continue
+                for module, (verdict, feature, extra) in r["modules"].items():
+                    artifact = {"floor": f"{files}/frame-{i}.labels.png",
+                                "fused": f"{files}/frame-{i}.overlay.jpg"}.get(module)
+                    extra = extra | ({"timings": r["timings"], "analysis_shape": r["analysis_shape"],
+                                      "scale": r["scale"]} if module == "fused" else {})
+                    values.append((vid, i, module, run_id, verdict, feature, json.dumps(extra), artifact))
+            con.executemany("INSERT INTO detections VALUES (?, ?, ?, ?, ?, ?, ?, ?)", values)
+
+        ctx.commit(write, summary)
     return summary
 
 

@@ -11,8 +11,11 @@ from __future__ import annotations
 
 import json
 import platform
+import shutil
 import sys
-from collections.abc import Callable
+import uuid
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from datetime import datetime
 from importlib import metadata
@@ -105,6 +108,24 @@ class Stage:
     run: Callable[[StageContext], dict]
     #: True when the stored results are current for this config (``process`` skips the stage).
     is_done: Callable[[StageContext], bool]
+
+
+@contextmanager
+def run_folder(parent: Path, prefix: str, *, stale: Callable[[Path], bool] = lambda _: True) -> Iterator[Path]:
+    """A new folder ``parent/<prefix><8 hex digits>`` for one run's files, for the ``with`` block
+    that fills it and commits the rows pointing into it. When the block fails the folder goes (the
+    store still points at the previous run's); when it succeeds, the parent's other entries that
+    ``stale`` accepts go (older runs' files, this run's cache)."""
+    folder = parent / f"{prefix}{uuid.uuid4().hex[:8]}"
+    folder.mkdir(parents=True)
+    try:
+        yield folder
+    except BaseException:
+        shutil.rmtree(folder, ignore_errors=True)
+        raise
+    for old in parent.iterdir():
+        if old != folder and stale(old):
+            shutil.rmtree(old, ignore_errors=True)
 
 
 def is_current(ctx: StageContext, upstream: tuple[str, ...]) -> bool:

@@ -167,6 +167,12 @@ class Store:
         raise MapreviewError(f"no version {site}/{version} in {self.path} ({hint}); "
                              f"create it with `mapreview ingest {site} {version} PATH`")
 
+    def is_metric(self, con: duckdb.DuckDBPyConnection, vid: int) -> bool:
+        """Whether version ``vid``'s reconstruction has a metric scale (its alignment names a scale
+        source: the camera height, the floor, ...); False without a reconstruction."""
+        row = con.execute("SELECT alignment FROM reconstructions WHERE version_id = ?", [vid]).fetchone()
+        return row is not None and json.loads(row[0]).get("scale_source") not in (None, "none")
+
     def ensure_version(self, con: duckdb.DuckDBPyConnection, site: str, version: str, *, source: str,
                        source_kind: str) -> int:
         """Create site and version when missing (inside the caller's transaction); returns the id."""

@@ -1,7 +1,7 @@
 """The viewer's timings on a workspace's map, in headless chromium (software WebGL) on this machine.
 
     .venv/bin/python benchmarks/viewer_speed.py WORKSPACE [--site demo --version v1]
-        [--point-budget 1000000] [--mesh-budget 250000] [--cut 2.2] [--clicks 20] [--json PATH] [--screenshots DIR]
+        [--point-budget 1000000] [--mesh-budget 150000] [--cut 2.2] [--clicks 20] [--json PATH] [--screenshots DIR]
 
 Reports: the map's first load on the server (PLY, simplification), the session's build for one
 browser (scene and panels), the page ready (from navigation until the GPU has finished the first
@@ -69,7 +69,7 @@ def main() -> None:
     parser.add_argument("--site", default="demo")
     parser.add_argument("--version", default="v1")
     parser.add_argument("--point-budget", type=int, default=1_000_000)
-    parser.add_argument("--mesh-budget", type=int, default=250_000)
+    parser.add_argument("--mesh-budget", type=int, default=150_000)
     parser.add_argument("--cut", type=float, default=2.2, help="the cut height (m); 10 shows the whole map")
     parser.add_argument("--clicks", type=int, default=20)
     parser.add_argument("--port", type=int, default=8097)
@@ -117,8 +117,7 @@ def main() -> None:
             page.wait_for_timeout(50)  # (not time.sleep: the screencast needs its frames acknowledged)
         session = next(iter(viewer.sessions.values()))
         page.wait_for_selector("text=Cut above (m)", timeout=120_000)
-        disp = session.loaded.display
-        faces = len(disp.subset(session.shown(disp.labels, disp.xyz)).faces)
+        faces = session._faces_shown
         points = len(session._points_pick)
         ready = None
         while ready is None:  # ready: the GPU has finished the first frame that drew the whole cloud and mesh

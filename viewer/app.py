@@ -137,7 +137,7 @@ class Viewer:
     ``point_budget`` points of a cloud and ``mesh_budget`` vertices of a mesh."""
 
     def __init__(self, workspace: Workspace, *, host: str = "127.0.0.1", port: int = 8080, site: str | None = None,
-                 version: str | None = None, point_budget: int = 1_000_000, mesh_budget: int = 250_000,
+                 version: str | None = None, point_budget: int = 1_000_000, mesh_budget: int = 150_000,
                  author: str | None = None, poll_s: float = 1.0, cut_height: float = 2.2):
         self.workspace = workspace
         versions = self.versions()

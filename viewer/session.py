@@ -56,6 +56,7 @@ class Session:
         self.picker, self.picker_vertex = MeshPicker(np.zeros((0, 3)), np.zeros((0, 3))), np.zeros(0, np.int64)
         self._picker_key: tuple | None = None
         self._points_pick = np.zeros(0, np.int64)
+        self._faces_shown = 0
         self._draw_lock = threading.Lock()
         gui = client.gui
         client.scene.set_up_direction("+z")
@@ -190,6 +191,7 @@ class Session:
                 sub = disp.subset(shown)
                 self.picker = MeshPicker(sub.xyz, sub.faces)
                 self.picker_vertex = lm.display_vertex[np.flatnonzero(shown)]
+            self._faces_shown = 0 if disp is None else len(sub.faces)
         glb = lm.mesh_glb(shown_key[1], shown_key[2], mode)
         if glb is not None:
             parts.append(scene.add_glb("/map/mesh", glb, cast_shadow=False, receive_shadow=False))
@@ -207,7 +209,7 @@ class Session:
                 "/map/points", mesh.xyz[pick], colors, point_size=float(size),
                 precision="float32" if far > 100 else "float16"))
             self.info.content = (f"map: {len(mesh.xyz):,} vertices, {len(mesh.faces):,} faces; shown: "
-                                 f"{len(disp.faces):,} faces, {len(pick):,} points")
+                                 f"{self._faces_shown:,} faces, {len(pick):,} points")
         else:
             self.info.content = "This version has no fused map yet (`mapreview process`)."
         self._replace("point cloud", points)

@@ -5,10 +5,10 @@ the viewer's folder."""
 from __future__ import annotations
 
 import json
-import shutil
 
 import numpy as np
 import pytest
+from drives import ingest_first_frames  # tests/support/drives.py
 
 from backend.cli import main
 from backend.errors import MapreviewError
@@ -18,14 +18,8 @@ from backend.workspace import Workspace
 
 @pytest.fixture(scope="module")
 def fused_ws(small_drive, tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("fused")
-    src = tmp / "drive"
-    src.mkdir()
-    for i in range(14):
-        shutil.copy(small_drive / "v1" / f"frame-{i:06d}.color.png", src / f"frame-{i:06d}.color.png")
-    shutil.copy(small_drive / "v1" / "camera-intrinsics.txt", src)
-    ws = tmp / "ws"
-    assert main(["--workspace", str(ws), "ingest", "s", "v1", str(src), "--fps", "0", "--blur-ratio", "0"]) == 0
+    ws = tmp_path_factory.mktemp("fused") / "ws"
+    ingest_first_frames(small_drive, ws, 14)
     assert main(["--workspace", str(ws), "process", "s", "v1"]) == 0
     return ws
 

@@ -4,11 +4,11 @@ train-obstacles) with their figures and their errors."""
 from __future__ import annotations
 
 import json
-import shutil
 
 import cv2
 import numpy as np
 import pytest
+from drives import ingest_first_frames  # tests/support/drives.py
 
 from backend.cli import main
 from backend.perceive import PerceiveConfig, _key, horizon_row
@@ -24,13 +24,8 @@ def _detections(ws, site="s", version="v1"):
 
 
 def test_perceive_stage_stores_every_module_and_resumes(small_drive, tmp_path, capsys):
-    src = tmp_path / "drive"
-    src.mkdir()
-    for i in range(10):
-        shutil.copy(small_drive / "v1" / f"frame-{i:06d}.color.png", src / f"frame-{i:06d}.color.png")
-    shutil.copy(small_drive / "v1" / "camera-intrinsics.txt", src)
     ws = tmp_path / "ws"
-    assert main(["--workspace", str(ws), "ingest", "s", "v1", str(src), "--fps", "0", "--blur-ratio", "0"]) == 0
+    src = ingest_first_frames(small_drive, ws, 10)
     assert main(["--workspace", str(ws), "process", "s", "v1", "--until", "depth"]) == 0
     # A frame already perceived by a run that was killed: its cached result is used as it is.
     version_dir = Workspace(ws).version_dir("s", "v1")
