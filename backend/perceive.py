@@ -9,9 +9,11 @@ values, at the analysis size) and ``frame-N.overlay.jpg`` (what the viewer's ins
 Inside a posed drive the geometry replaces guesses: each registered frame's horizon comes from
 its pose (the world is Z up after the pose stage), its focal length from the intrinsics, its
 camera height from its height above the floor (z = 0) when the scale is metric, floor
-evidence from a posed neighbour frame warped onto it by the floor's homography
-(:mod:`reconstruction.floor_homography`; on the demo drive it lifts floor F1 from 0.50 to 0.80),
-and the SfM points it saw, which decide the depth module (elevated points in the path).
+evidence from a posed neighbour frame warped onto it by the floor's homography and, where the
+depth stage's metric depth is known, from that depth against the floor plane's
+(:mod:`reconstruction.floor_homography`; on the demo drive they lift floor F1 from 0.50 to 0.80
+and then to 0.98), and the SfM points it saw, which decide the depth module (elevated points in
+the path).
 
 Resumable: each frame's result is kept in ``VERSION/perception/cache-KEY/`` (KEY: the config)
 as it is computed, so a killed run continues where it stopped; the store is written once, with
@@ -39,7 +41,11 @@ from perception.depth import SceneHint
 from perception.image import PerceptionError
 from perception.overlay import draw_overlay
 from perception.pipeline import PerceptionConfig
-from reconstruction.floor_homography import floor_evidence, floor_homography
+from reconstruction.floor_homography import (
+    floor_depth_evidence,
+    floor_evidence,
+    floor_homography,
+)
 from reconstruction.frames import FrameSourceError, decode_image
 from reconstruction.sfm import camera_matrix
 
@@ -93,11 +99,10 @@ def _drive_geometry(idx: int, poses: dict[int, np.ndarray], model: str, params: 
         world = np.c_[seen["x"][sel], seen["y"][sel], seen["z"][sel]]
         depth = (world @ T[2, :3] + T[2, 3]) / centre_z
         hint["points"] = np.c_[seen["u"][sel], seen["v"][sel], depth, world[:, 2] / centre_z]
-    out: dict = {"hint": hint}
+    out: dict = {"hint": hint, "K": K.tolist(), "pose": T.tolist()}
     nb = _floor_neighbour(idx, poses, centre_z)
     if nb is not None:
-        out.update(K=K.tolist(), pose=T.tolist(),
-                   neighbour={"path": str(image_of[nb]), "pose": poses[nb].tolist()})
+        out["neighbour"] = {"path": str(image_of[nb]), "pose": poses[nb].tolist()}
     return out
 
 
@@ -150,6 +155,12 @@ def _perceive_frame(job: dict) -> dict:
             H = floor_homography(K, np.asarray(job["pose"], float), K, np.asarray(nb["pose"], float))
             if H is not None:
                 hint.floor_evidence = floor_evidence(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY), other, H, hint.horizon_v)
+        if hint.depth_m is not None:  # metric depth: the floor plane's depth says more, where it is known
+            geometric = floor_depth_evidence(hint.depth_m, np.asarray(job["depth_K"], float).reshape(3, 3),
+                                             np.asarray(job["pose"], float))
+            geometric = cv2.resize(geometric, (img.shape[1], img.shape[0]), interpolation=cv2.INTER_NEAREST)
+            hint.floor_evidence = geometric if hint.floor_evidence is None else \
+                np.where(geometric != 0, geometric, hint.floor_evidence)
         try:
             p = perceiver()(rgb, hint, what=str(path))
         except PerceptionError as exc:
@@ -195,8 +206,8 @@ def run(ctx: StageContext) -> dict:
                            "FROM frames WHERE version_id = ? ORDER BY idx", [vid]).fetchall()
         metric = store.is_metric(con, vid)
         depth_run = ctx.store.last_run(con, ctx.site, ctx.version, "depth")
-        depth_of = {i: (p, u) for i, p, u in con.execute(
-            "SELECT frame_idx, depth_path, depth_unit FROM depth_maps WHERE version_id = ?", [vid]).fetchall()
+        depth_of = {i: (p, u, k) for i, p, u, k in con.execute(
+            "SELECT frame_idx, depth_path, depth_unit, K FROM depth_maps WHERE version_id = ?", [vid]).fetchall()
         } if cfg.use_poses else {}
         seen = con.execute("SELECT t.frame_idx, t.u, t.v, p.x, p.y, p.z FROM point_tracks t JOIN sparse_points p "
                            "USING (version_id, point_id) WHERE t.version_id = ? ORDER BY t.frame_idx",
@@ -215,7 +226,7 @@ def run(ctx: StageContext) -> dict:
             job.update(_drive_geometry(idx, poses, model, params, seen, metric, image_of))
             if idx in depth_of and metric:
                 job["depth_path"] = str(ctx.version_dir / depth_of[idx][0])
-                job["depth_unit"] = depth_of[idx][1]
+                job["depth_unit"], job["depth_K"] = depth_of[idx][1], list(depth_of[idx][2])
         jobs.append(job)
     results: dict[int, dict] = {}
     bar = ctx.progress(len(jobs), "perceive")

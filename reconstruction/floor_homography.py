@@ -1,10 +1,15 @@
-"""Which pixels of a posed frame lie on the floor, from a neighbouring posed frame.
+"""Which pixels of a posed frame lie on the floor, from a neighbouring posed frame or from the
+frame's own metric depth.
 
 The floor (z = 0 in the aligned world) maps between two views by a plane-induced homography;
 warping the neighbour into the frame with it lines up floor pixels and nothing else (walls and
 obstacles rise from the floor and move with parallax). Where the image has texture, a small
 residual after the warp is evidence of floor and a large one evidence of not-floor; untextured
 pixels carry no evidence (any surface matches itself there).
+
+With a metric depth map (the depth stage's stereo), the depth the floor plane would have at each
+pixel says the same more directly: a pixel as far as the floor there is floor-consistent, one
+clearly nearer sees something standing on the floor (a wall, an obstacle).
 """
 
 from __future__ import annotations
@@ -59,3 +64,31 @@ def floor_evidence(grey_a: np.ndarray, grey_b: np.ndarray, H_ab: np.ndarray, hor
     if horizon_v is not None:
         evidence[: max(0, int(np.ceil(horizon_v)) + 2)] = 0
     return evidence.astype(np.float32)
+
+
+def floor_depth_evidence(depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray, tolerance: float = 0.06,
+                         rise: float = 0.15) -> np.ndarray:
+    """(H, W) float32 per-pixel floor evidence of a frame from its metric depth: +1 where the
+    depth is the floor plane's there (within ``tolerance``, relative), -1 where it is nearer by
+    more than ``rise`` (relative: something stands on the floor), linear in between; 0 where the
+    depth is unknown, farther than the floor (a reflection in a glossy floor) or the pixel's ray
+    never meets the floor (at or above the horizon).
+
+    Args:
+        depth: (H, W) metres along the optical axis, NaN or <= 0 unknown.
+        K: (3, 3) intrinsics of the depth map's pixels.
+        cam_from_world: (3, 4) pose in the Z-up metric world, floor at z = 0.
+    """
+    h, w = depth.shape
+    up = cam_from_world[:, 2]  # world +Z in camera coordinates
+    height = float(-(cam_from_world[:, :3].T @ cam_from_world[:, 3])[2])
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    rays = np.linalg.inv(K) @ np.stack([u.ravel(), v.ravel(), np.ones(u.size)])  # z = 1
+    down = (up @ rays).reshape(h, w)  # < 0: the ray descends and meets the floor
+    with np.errstate(divide="ignore", invalid="ignore"):
+        floor = np.where(down < -1e-6, -height / down, np.nan)
+        ratio = depth / floor
+    evidence = np.clip(((1 - tolerance) - ratio) / (rise - tolerance) * -2 + 1, -1, 1)
+    evidence = np.where(ratio >= 1 - tolerance, 1.0, evidence)
+    known = np.isfinite(ratio) & (depth > 0) & (ratio <= 1 + tolerance) & (height > 0)
+    return np.where(known, evidence, 0).astype(np.float32)
