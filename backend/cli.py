@@ -134,7 +134,7 @@ def cmd_export(args: argparse.Namespace) -> int:
 
     ws = Workspace.resolve(args.workspace)
     files = export_map(ws, args.site, args.version, args.format, Path(args.out).expanduser(), overwrite=args.force,
-                       labels=parse_labels(args.labels))
+                       labels=parse_labels(args.labels), max_faces=args.max_faces)
     for f in files:
         print(f)
     return 0
@@ -374,6 +374,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, metavar="PATH",
                    help="the file to write (PLY: also PATH.points.ply; both: a PATH.json sidecar)")
     p.add_argument("--labels", metavar="LIST", help="only these labels, e.g. floor,wall (default: all)")
+    p.add_argument("--max-faces", type=int, metavar="N", help="simplify the mesh to at most N faces (vertex "
+                   "clustering; for tools that cannot take the full map; default: the full mesh)")
     p.add_argument("--force", action="store_true", help="replace existing files")
     p.set_defaults(func=cmd_export)
 

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from backend.errors import MapreviewError
+from backend.lod import simplify_mesh
 from backend.plyio import PlyMap, read_ply, write_ply
 from backend.workspace import Workspace
 from perception.labels import LABEL_COLORS, Label
@@ -55,8 +56,11 @@ def parse_labels(text: str | None) -> set[Label] | None:
 
 
 def export_map(workspace: Workspace, site: str, version: str, fmt: str, out: Path, *, overwrite: bool = False,
-               labels: set[Label] | None = None, root: Path | None = None) -> list[Path]:
+               labels: set[Label] | None = None, root: Path | None = None, max_faces: int | None = None) -> list[Path]:
     """Write the map of site/version to ``out`` (and its companions); returns the files written.
+
+    ``max_faces``: simplify the mesh to at most that many faces (vertex clustering,
+    :func:`simplified`) for tools that cannot take the full one; the point cloud is kept whole.
 
     Raises:
         MapreviewError: unknown format, no fused map, a file that exists (without ``overwrite``),
@@ -64,6 +68,8 @@ def export_map(workspace: Workspace, site: str, version: str, fmt: str, out: Pat
     """
     if fmt not in FORMATS:
         raise MapreviewError(f"unknown export format {fmt!r}; choose one of {', '.join(FORMATS)}")
+    if max_faces is not None and max_faces < 100:
+        raise MapreviewError(f"--max-faces {max_faces}: a map needs at least 100 faces")
     out = Path(out)
     if out.suffix.lower() != f".{fmt}":
         out = out.with_name(out.name + f".{fmt}")
@@ -87,12 +93,16 @@ def export_map(workspace: Workspace, site: str, version: str, fmt: str, out: Pat
                              "FROM frames WHERE version_id = ? AND registered ORDER BY idx", [vid]).fetchall()
     vdir = workspace.version_dir(site, version)
     mesh = read_ply(vdir / row[0])
+    full_faces = 0 if mesh.faces is None else len(mesh.faces)
+    if max_faces is not None and full_faces > max_faces:
+        mesh = simplified(mesh, max_faces)
     alignment = json.loads(rec[0]) if rec else {}
     keep = labels or set(MAP_LABELS)
     info = {"site": site, "version": version, "exported_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
             "generator": f"mapreview {_version()}", "units": "metres", "scale_source": alignment.get("scale_source"),
             "scale_uncertainty": alignment.get("scale_uncertainty"), "voxel_m": row[2],
-            "labels": {lab.name.lower(): int(lab) for lab in MAP_LABELS if lab in keep}}
+            "labels": {lab.name.lower(): int(lab) for lab in MAP_LABELS if lab in keep},
+            "faces": 0 if mesh.faces is None else len(mesh.faces), "faces_fused": full_faces}
     out.parent.mkdir(parents=True, exist_ok=True)
     if fmt == "glb":
         _write_glb(out, mesh, keep, info)
@@ -123,6 +133,21 @@ def _frame_entry(row: tuple, frame_from_map: np.ndarray) -> dict:
     world_from_cam[:3, 3] = frame_from_map @ (-T[:, :3].T @ T[:, 3])
     return {"idx": idx, "image": image, "width": w, "height": h, "K": camera_matrix(model, params).tolist(),
             "world_from_cam": world_from_cam.tolist(), "camera_axes": "OpenCV (x right, y down, z forward)"}
+
+
+def simplified(mesh: PlyMap, max_faces: int) -> PlyMap:
+    """The mesh vertex-clustered (:func:`backend.lod.simplify_mesh`) to at most ``max_faces``
+    faces (60-95 % of it on the demo map): each kept vertex is one of the originals, with its colour,
+    normal, label and confidence."""
+    budget = max(max_faces // 2, 3)  # a surface mesh has about twice as many faces as vertices
+    for _ in range(8):
+        keep, faces = simplify_mesh(mesh.xyz, mesh.faces, budget)
+        if len(faces) <= max_faces:
+            break
+        budget = max(int(budget * 0.95 * max_faces / len(faces)), 3)
+    else:
+        raise MapreviewError(f"could not simplify the map to {max_faces} faces (still {len(faces)})")
+    return PlyMap(mesh.xyz[keep], mesh.rgb[keep], mesh.normals[keep], mesh.labels[keep], mesh.confidence[keep], faces)
 
 
 def matte_mesh(xyz: np.ndarray, faces: np.ndarray, normals: np.ndarray, rgb: np.ndarray):

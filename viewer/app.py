@@ -21,6 +21,7 @@ import viser
 
 from backend.errors import MapreviewError
 from backend.export import matte_mesh
+from backend.lod import decimate, simplify_mesh
 from backend.mapview import MapView, list_versions, load_map_view, map_run
 from backend.plyio import PlyMap
 from backend.review import (
@@ -32,7 +33,7 @@ from backend.review import (
 from backend.workspace import Workspace
 from perception.labels import Label
 from reconstruction.fusion import MAP_LABELS
-from viewer.layers import decimate, label_mask, simplify_mesh, vertex_colors
+from viewer.layers import label_mask, vertex_colors
 from viewer.session import Session
 
 log = logging.getLogger(__name__)

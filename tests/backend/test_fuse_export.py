@@ -124,6 +124,30 @@ def test_depth_stage_with_a_depth_anything_model(fused_ws, tmp_path):
     assert depth.shape == (rows[0][2], rows[0][1]) and np.nanmin(depth) > 0
 
 
+def test_export_simplified_to_a_face_budget(fused_ws, tmp_path):
+    import trimesh
+
+    full = trimesh.load(export_map(Workspace(fused_ws), "s", "v1", "glb", tmp_path / "full.glb")[0])
+    out = export_map(Workspace(fused_ws), "s", "v1", "glb", tmp_path / "small.glb", max_faces=2000)
+    small = trimesh.load(out[0])
+    faces = sum(len(g.faces) for g in small.geometry.values())
+    assert 800 <= faces <= 2000 < sum(len(g.faces) for g in full.geometry.values())  # at most the budget
+    assert set(small.geometry) == set(full.geometry)  # every label keeps its node
+    from scipy.spatial import cKDTree
+
+    def vertices(scene):
+        return np.vstack([g.vertices for g in scene.geometry.values()])
+
+    gap, _ = cKDTree(vertices(full)).query(vertices(small))
+    assert gap.max() < 1e-5  # each kept vertex is one of the map's own (its label and colour with it)
+    area = sum(g.area for g in small.geometry.values()) / sum(g.area for g in full.geometry.values())
+    assert 0.6 < area < 1.3  # the surface stays (coarser)
+    sidecar = json.loads(out[-1].read_text())
+    assert sidecar["faces"] == faces and sidecar["faces_fused"] > 2000
+    with pytest.raises(MapreviewError, match="at least 100 faces"):
+        export_map(Workspace(fused_ws), "s", "v1", "glb", tmp_path / "tiny.glb", max_faces=10)
+
+
 def test_matte_mesh_is_a_non_metallic_double_sided_glb_with_linear_vertex_colours():
     xyz = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], float)
     rgb = np.array([[255, 0, 0], [128, 128, 128], [0, 0, 0]], np.uint8)

@@ -6,11 +6,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from backend.lod import decimate, simplify_mesh
 from backend.mapview import FrameInfo
 from perception.labels import LABEL_COLORS, Label
 from viewer.annotate import smooth_stroke
 from viewer.inspector import frame_filter
-from viewer.layers import decimate, nice_length, simplify_mesh, vertex_colors
+from viewer.layers import nice_length, vertex_colors
 from viewer.picking import MeshPicker, project
 
 
