@@ -63,7 +63,23 @@ def source_kind(source: Path) -> str:
 
 
 def fingerprint(source: Path) -> str:
-    """A hash of the names, sizes and modification times of the source's files."""
+    """A hash of the names and sizes of the source's files and of 4 KiB at the start, middle and
+    end of each: a copied or touched source (new modification times) is the same source, an
+    edited or replaced file is not, and a video of gigabytes is not read whole."""
+    files = [source] if source.is_file() else sorted(p for p in source.iterdir() if p.is_file())
+    h = hashlib.sha1()
+    for p in files:
+        size = p.stat().st_size
+        h.update(f"{p.name}\0{size}\n".encode())
+        with p.open("rb") as f:
+            for at in sorted({0, max(size // 2 - 2048, 0), max(size - 4096, 0)}):
+                f.seek(at)
+                h.update(f.read(4096))
+    return h.hexdigest()
+
+
+def _old_fingerprint(source: Path) -> str:
+    """The fingerprint of versions ingested before 2026-12-16 (names, sizes, modification times)."""
     files = [source] if source.is_file() else sorted(p for p in source.iterdir() if p.is_file())
     h = hashlib.sha1()
     for p in files:
@@ -96,7 +112,10 @@ def is_done(ctx: StageContext) -> bool:
         last = ctx.store.last_run(con, ctx.site, ctx.version, "ingest")
     if last is None or not source.exists():
         return False
-    return last["config"] == config_dict(cfg) and last["summary"].get("fingerprint") == fingerprint(source)
+    summary = last["summary"]
+    same = summary.get("content_fingerprint") == fingerprint(source) if "content_fingerprint" in summary else \
+        summary.get("fingerprint") == _old_fingerprint(source)
+    return last["config"] == config_dict(cfg) and same
 
 
 def run(ctx: StageContext) -> dict:
@@ -132,7 +151,7 @@ def run(ctx: StageContext) -> dict:
                 "INSERT INTO frames (version_id, idx, timestamp_s, image_path, source_name, width, height, sharpness) "
                 "VALUES (?, ?, ?, ?, ?, ?, ?, ?)", [(vid, *r) for r in rows])
 
-        summary = {"frames": len(kept), "source_kind": kind, "fingerprint": fingerprint(source),
+        summary = {"frames": len(kept), "source_kind": kind, "content_fingerprint": fingerprint(source),
                    "skipped": [asdict(s) for s in skipped], "folder": folder, **extra}
         ctx.commit(write, summary)
     except BaseException:

@@ -60,6 +60,41 @@ def test_image_folder_in_natural_order_copied_and_idempotent(tmp_path, capsys):
     assert len([p for p in vdir.iterdir() if p.name.startswith("frames-")]) == 1
 
 
+def test_a_touched_source_is_the_same_an_edited_one_is_not(tmp_path, capsys):
+    import os
+
+    src = _folder(tmp_path / "drive", 5)
+    ws = tmp_path / "ws"
+    assert _ingest(ws, "s", "v1", str(src), "--blur-ratio", "0") == 0
+    capsys.readouterr()
+    for p in src.iterdir():  # copied back from a backup, or checked out again: new modification times
+        os.utime(p, (1_000_000_000, 1_000_000_000))
+    assert _ingest(ws, "s", "v1", str(src), "--blur-ratio", "0") == 0
+    assert "nothing to do" in capsys.readouterr().out
+    data = bytearray((src / "img_2.jpg").read_bytes())
+    data[-3] ^= 0xFF  # one byte of the image data changed, the size kept
+    (src / "img_2.jpg").write_bytes(bytes(data))
+    assert _ingest(ws, "s", "v1", str(src), "--blur-ratio", "0") == 2
+    assert "already holds 5 frames" in capsys.readouterr().err
+
+
+def test_a_version_ingested_with_the_old_fingerprint_stays_current(tmp_path, capsys):
+    from backend.ingest import _old_fingerprint
+
+    src = _folder(tmp_path / "drive", 4)
+    ws = tmp_path / "ws"
+    assert _ingest(ws, "s", "v1", str(src), "--blur-ratio", "0") == 0
+    store = Workspace(ws).store()
+    with store.transaction() as con:  # as stored before 2026-12-16: names, sizes, modification times
+        run = store.last_run(con, "s", "v1", "ingest")
+        summary = {k: v for k, v in run["summary"].items() if k != "content_fingerprint"}
+        summary["fingerprint"] = _old_fingerprint(src)
+        con.execute("UPDATE runs SET summary = ? WHERE run_id = ?", [json.dumps(summary), run["run_id"]])
+    capsys.readouterr()
+    assert _ingest(ws, "s", "v1", str(src), "--blur-ratio", "0") == 0
+    assert "nothing to do" in capsys.readouterr().out
+
+
 def test_corrupt_and_non_image_files_are_skipped_by_name(tmp_path, capsys):
     src = _folder(tmp_path / "drive", 6)
     good = (src / "img_3.jpg").read_bytes()
