@@ -61,7 +61,9 @@ class Session:
         gui = client.gui
         client.scene.set_up_direction("+z")
         # No shadows: a fixed "sun" casts nothing meaningful indoors, and each shadow cascade draws the whole
-        # mesh again (three more draws of it per frame: seconds per frame in a software renderer).
+        # mesh again (three more draws of it per frame: seconds per frame in a software renderer). No
+        # environment map either (its prefiltering cost the first frame ~4 s there): a hemisphere light
+        # lights what the default lights do not reach.
         client.scene.configure_default_lights(enabled=True, cast_shadow=False)
         client.scene.configure_environment_map(hdri=None)
         client.scene.add_light_hemisphere("/light", sky_color=(255, 255, 255), ground_color=(150, 150, 150), intensity=1.0)
