@@ -30,6 +30,7 @@ import numpy as np
 from backend.depth import DepthConfig
 from backend.errors import MapreviewError
 from backend.evaluate import link_frames, read_sequence
+from backend.fuse import FuseConfig
 from backend.perceive import PerceiveConfig
 from backend.plyio import read_ply
 from backend.pose import PoseConfig
@@ -39,7 +40,6 @@ from reconstruction.depth import scale_intrinsics
 from reconstruction.fusion import (
     _TO_MAP,
     MAP_LABELS,
-    FusionConfig,
     FusionFrame,
     integrate,
     voxel_size,
@@ -104,10 +104,12 @@ def _distances(points: np.ndarray, vertices: np.ndarray | None = None, faces: np
 
 def eval_fusion(folder: Path, *, stride: int = 1, limit: int | None = None, depth: DepthConfig = DepthConfig(),
                 pose: PoseConfig = PoseConfig(), perceive: PerceiveConfig = PerceiveConfig(),
-                fusion: FusionConfig = FusionConfig(), work_dir: Path | None = None) -> dict:
+                fuse: FuseConfig = FuseConfig(), work_dir: Path | None = None) -> dict:
     """Run the pipeline on the sequence and measure its map (module docstring). Returns the
     DESIGN.md keys ``frames``, ``accuracy_median_m``, ``completeness_5cm``, ``label_accuracy``
-    and details."""
+    and details. ``fuse`` serves the fuse stage and the reference fused from the ground truth;
+    with a ``work_dir`` kept from an earlier call only the stages whose settings changed run."""
+    fusion = fuse.fusion
     import open3d as o3d
     from scipy.spatial import cKDTree
 
@@ -127,7 +129,7 @@ def eval_fusion(folder: Path, *, stride: int = 1, limit: int | None = None, dept
         ctx = StageContext(ws, SITE, VERSION, "ingest", IngestConfig(source=str(images), fps=0.0))
         if not INGEST.is_done(ctx):
             run_stage(ctx, INGEST)
-        process(ws, SITE, VERSION, configs={"pose": pose, "depth": depth, "perceive": perceive})
+        process(ws, SITE, VERSION, configs={"pose": pose, "depth": depth, "perceive": perceive, "fuse": fuse})
         seconds = time.perf_counter() - t0
         store = ws.store()
         with store.reader() as con:
