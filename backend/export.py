@@ -137,16 +137,20 @@ def _frame_entry(row: tuple, frame_from_map: np.ndarray) -> dict:
 
 def simplified(mesh: PlyMap, max_faces: int) -> PlyMap:
     """The mesh vertex-clustered (:func:`backend.lod.simplify_mesh`) to at most ``max_faces``
-    faces (60-95 % of it on the demo map): each kept vertex is one of the originals, with its colour,
-    normal, label and confidence."""
+    faces (aiming at 90-100 % of it, a few tries): each kept vertex is one of the originals, with
+    its colour, normal, label and confidence."""
+    best = None
     budget = max(max_faces // 2, 3)  # a surface mesh has about twice as many faces as vertices
-    for _ in range(8):
+    for _ in range(6):
         keep, faces = simplify_mesh(mesh.xyz, mesh.faces, budget)
-        if len(faces) <= max_faces:
+        if len(faces) <= max_faces and (best is None or len(faces) > len(best[1])):
+            best = keep, faces
+        if max_faces * 0.9 <= len(faces) <= max_faces:
             break
-        budget = max(int(budget * 0.95 * max_faces / len(faces)), 3)
-    else:
+        budget = max(int(budget * 0.97 * max_faces / max(len(faces), 1)), 3)
+    if best is None:
         raise MapreviewError(f"could not simplify the map to {max_faces} faces (still {len(faces)})")
+    keep, faces = best
     return PlyMap(mesh.xyz[keep], mesh.rgb[keep], mesh.normals[keep], mesh.labels[keep], mesh.confidence[keep], faces)
 
 

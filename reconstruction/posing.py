@@ -36,6 +36,12 @@ def pose_drive(image_dir: Path, names: list[str], work_dir: Path, sfm: SfmConfig
     """
     model = run_sfm(image_dir, names, work_dir, sfm, progress)
     order = sorted(model.cam_from_world)
+    centres = np.stack([-(model.cam_from_world[i][:, :3].T @ model.cam_from_world[i][:, 3]) for i in order])
+    for i, jump in zip(order, off_path(centres, np.array(order))):
+        if jump is not None:  # a wrong registration: worse than none (its depth would land elsewhere in the map)
+            del model.cam_from_world[i]
+            model.unregistered[i] = f"its pose is off the drive's path ({jump:.0f} steps from its neighbours)"
+    order = sorted(model.cam_from_world)
     cams_sfm = np.stack([model.cam_from_world[i] for i in order])
     times = None
     if timestamps is not None and all(timestamps[i] is not None for i in order):
@@ -43,3 +49,35 @@ def pose_drive(image_dir: Path, names: list[str], work_dir: Path, sfm: SfmConfig
     a = align(cams_sfm, model.points, times, alignment)
     return PosedDrive(model, a, order, transform_cameras(cams_sfm, a.world_from_sfm),
                       transform_points(model.points, a.world_from_sfm))
+
+
+def off_path(centres: np.ndarray, idx: np.ndarray, max_steps: float = 3.0) -> list[float | None]:
+    """Cameras whose position jumps off the drive's path (a wrong registration).
+
+    A robot moves smoothly: each camera lies near the median of its (up to) two neighbours on
+    each side. One farther from it than ``max_steps`` times the drive's median step per frame
+    (times the frames between, where frames are missing) is off the path. Units need not be
+    metric.
+
+    Args:
+        centres: (N, 3) camera centres in drive order; idx: (N,) their frame indices.
+    Returns:
+        Per camera, None, or its distance from its neighbours' median in median steps.
+    """
+    n = len(centres)
+    if n < 5:
+        return [None] * n
+    steps = np.linalg.norm(np.diff(centres, axis=0), axis=1) / np.maximum(np.diff(idx), 1)
+    step = float(np.median(steps))
+    if step <= 0:
+        return [None] * n
+    out: list[float | None] = []
+    for k in range(n):
+        nb = [j for j in range(max(0, k - 2), min(n, k + 3)) if j != k]
+        if len(nb) < 2:
+            out.append(None)
+            continue
+        gap = float(np.linalg.norm(centres[k] - np.median(centres[nb], axis=0)))
+        frames = max(float(np.median(np.abs(idx[nb] - idx[k]))), 1.0)
+        out.append(gap / step if gap > max_steps * step * frames else None)
+    return out

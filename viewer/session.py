@@ -155,8 +155,10 @@ class Session:
 
     # -- layers ---------------------------------------------------------------------------------
     def _replace(self, layer: str, handles: list) -> None:
+        reused = {h.name for h in handles}  # a node added under an old one's name has replaced it already
         for h in self._layers[layer]:
-            h.remove()
+            if h.name not in reused:
+                h.remove()
         self._layers[layer] = handles
         for h in handles:
             h.visible = self.layer_on[layer].value

@@ -66,9 +66,11 @@ def test_export_glb_has_label_nodes_y_up_and_metres(fused_ws, tmp_path, capsys):
     assert 1.0 < extent.max() < 30  # metres: 14 frames, 0.29 m apart, in a corridor
     assert scene.metadata["site"] == "s" and scene.metadata["version"] == "v1"
     sidecar = json.loads((tmp_path / "map.json").read_text())
-    assert len(sidecar["frames"]) == 14 and "Y up" in sidecar["coordinate_frame"]
-    # A camera in the sidecar is at the robot's height: y = 0.3 in glTF's frame.
-    assert sidecar["frames"][0]["world_from_cam"][1][3] == pytest.approx(0.3, abs=0.03)
+    # Every registered frame (SfM leaves out one now and then whose pose jumps off the path: see
+    # reconstruction.posing.off_path), its camera at the robot's height: y = 0.3 in glTF's frame.
+    assert len(sidecar["frames"]) >= 13 and "Y up" in sidecar["coordinate_frame"]
+    heights = np.array([f["world_from_cam"][1][3] for f in sidecar["frames"]])
+    assert np.median(heights) == pytest.approx(0.3, abs=0.03) and np.all(np.abs(heights - 0.3) < 0.3)
     # Never overwritten unless asked.
     assert main(["--workspace", str(fused_ws), "export", "s", "v1", "--format", "glb", "--out", str(out)]) == 2
     assert "already exists" in capsys.readouterr().err
@@ -131,7 +133,7 @@ def test_export_simplified_to_a_face_budget(fused_ws, tmp_path):
     out = export_map(Workspace(fused_ws), "s", "v1", "glb", tmp_path / "small.glb", max_faces=2000)
     small = trimesh.load(out[0])
     faces = sum(len(g.faces) for g in small.geometry.values())
-    assert 800 <= faces <= 2000 < sum(len(g.faces) for g in full.geometry.values())  # at most the budget
+    assert 1200 <= faces <= 2000 < sum(len(g.faces) for g in full.geometry.values())  # at most the budget
     assert set(small.geometry) == set(full.geometry)  # every label keeps its node
     from scipy.spatial import cKDTree
 

@@ -118,3 +118,24 @@ def test_pose_metrics():
     cams, _ = _scene(4.0, True)
     assert relative_rotation_error_deg(cams, cams) < 1e-6
     assert rotation_angle_deg(np.eye(3)) == pytest.approx(0.0)
+
+
+def test_off_path_finds_a_camera_that_jumps_and_spares_turns_ramps_and_gaps():
+    from reconstruction.posing import off_path
+
+    t = np.arange(20.0)
+    line = np.c_[t * 0.3, np.zeros(20), np.full(20, 0.3)]
+    assert off_path(line, np.arange(20)) == [None] * 20
+    for k in (0, 10, 19):  # a wrong registration 1.9 m up, at the start, the middle, the end
+        bad = line.copy()
+        bad[k, 2] = 2.2
+        found = off_path(bad, np.arange(20))
+        assert found[k] is not None and found[k] > 5 and all(f is None for i, f in enumerate(found) if i != k)
+    angle = t / 19 * np.pi  # a half turn of 5 m radius, climbing a ramp
+    arc = np.c_[5 * np.cos(angle), 5 * np.sin(angle), 0.3 + 0.05 * t]
+    assert off_path(arc, np.arange(20)) == [None] * 20
+    kept = np.r_[0:5, 9:20]  # four frames missing: a longer step there is no jump
+    assert off_path(line[kept], kept) == [None] * len(kept)
+    rng = np.random.default_rng(0)  # uneven speed and 1 cm noise
+    uneven = np.c_[np.cumsum(rng.uniform(0.1, 0.5, 20)), np.zeros(20), np.full(20, 0.3)] + rng.normal(0, 0.01, (20, 3))
+    assert off_path(uneven, np.arange(20)) == [None] * 20
