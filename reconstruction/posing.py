@@ -47,8 +47,17 @@ def pose_drive(image_dir: Path, names: list[str], work_dir: Path, sfm: SfmConfig
     if timestamps is not None and all(timestamps[i] is not None for i in order):
         times = np.array([timestamps[i] for i in order], float)
     a = align(cams_sfm, model.points, times, alignment)
-    return PosedDrive(model, a, order, transform_cameras(cams_sfm, a.world_from_sfm),
-                      transform_points(model.points, a.world_from_sfm))
+    cams = transform_cameras(cams_sfm, a.world_from_sfm)
+    if a.scale_source == "camera_height":  # a robot's fixed mount: the camera cannot climb or drop steeply
+        centres = np.einsum("nji,nj->ni", -cams[:, :, :3], cams[:, :, 3])
+        keep = np.ones(len(order), bool)
+        for k, why in enumerate(steep_segments(centres, alignment.camera_height_m)):
+            if why is not None:
+                keep[k] = False
+                del model.cam_from_world[order[k]]
+                model.unregistered[order[k]] = f"its pose is off the drive's path ({why})"
+        order, cams = [i for i, k in zip(order, keep) if k], cams[keep]
+    return PosedDrive(model, a, order, cams, transform_points(model.points, a.world_from_sfm))
 
 
 def off_path(centres: np.ndarray, idx: np.ndarray, max_steps: float = 3.0) -> list[float | None]:
@@ -80,4 +89,48 @@ def off_path(centres: np.ndarray, idx: np.ndarray, max_steps: float = 3.0) -> li
         gap = float(np.linalg.norm(centres[k] - np.median(centres[nb], axis=0)))
         frames = max(float(np.median(np.abs(idx[nb] - idx[k]))), 1.0)
         out.append(gap / step if gap > max_steps * step * frames else None)
+    return out
+
+
+def steep_segments(centres: np.ndarray, camera_height: float, max_grade: float = 0.35) -> list[str | None]:
+    """Cameras of a robot drive (fixed camera height) cut off from the drive by a step no robot
+    makes: a climb or drop steeper than ``max_grade`` (35 %: car-park ramps have 10-20 %) by
+    more than a third of the camera height. The steps split the drive into runs; the longest is
+    the drive, and walking out from it a run whose nearest camera lies within that grade of the
+    last camera kept is kept too (one bad camera between two good runs leaves both).
+
+    Args:
+        centres: (N, 3) camera centres in drive order, metres, Z up.
+    Returns:
+        Per camera, None, or why it is off the path.
+    """
+    n = len(centres)
+    out: list[str | None] = [None] * n
+    if n < 3:
+        return out
+
+    def steep(a: int, b: int) -> float | None:
+        rise = abs(float(centres[b, 2] - centres[a, 2]))
+        run = float(np.linalg.norm(centres[b, :2] - centres[a, :2]))
+        return rise if rise > camera_height / 3 and rise > max_grade * run else None
+
+    cuts = [k for k in range(1, n) if steep(k - 1, k) is not None]
+    if not cuts:
+        return out
+    runs = [(a, b) for a, b in zip([0, *cuts], [*cuts, n])]
+    main = max(range(len(runs)), key=lambda r: runs[r][1] - runs[r][0])
+    for direction in (-1, 1):
+        last = runs[main][0] if direction < 0 else runs[main][1] - 1
+        r = main + direction
+        while 0 <= r < len(runs):
+            a, b = runs[r]
+            near = b - 1 if direction < 0 else a
+            rise = steep(last, near)
+            if rise is None:
+                last = a if direction < 0 else b - 1
+            else:
+                for k in range(a, b):
+                    out[k] = (f"{rise:.2f} m higher or lower than the drive's camera {abs(near - last)} frame(s) "
+                              f"away: steeper than a robot drives")
+            r += direction
     return out

@@ -139,3 +139,21 @@ def test_off_path_finds_a_camera_that_jumps_and_spares_turns_ramps_and_gaps():
     rng = np.random.default_rng(0)  # uneven speed and 1 cm noise
     uneven = np.c_[np.cumsum(rng.uniform(0.1, 0.5, 20)), np.zeros(20), np.full(20, 0.3)] + rng.normal(0, 0.01, (20, 3))
     assert off_path(uneven, np.arange(20)) == [None] * 20
+
+
+def test_steep_segments_cut_off_what_a_robot_cannot_climb_and_keep_ramps():
+    from reconstruction.posing import steep_segments
+
+    t = np.arange(30.0)
+    flat = np.c_[t * 0.3, np.zeros(30), np.full(30, 0.3)]
+    assert steep_segments(flat, 0.3) == [None] * 30
+    ramp = flat.copy()  # a 15 % car-park ramp, 0.9 m up
+    ramp[:, 2] += np.clip(t - 10, 0, 10) * 0.3 * 0.15
+    assert steep_segments(ramp, 0.3) == [None] * 30
+    start = flat.copy()  # SfM put the first four cameras 0.8-2 m up (seen in the 14-frame test drive)
+    start[:4, 2] = [2.31, 2.18, 2.04, 1.07]
+    found = steep_segments(start, 0.3)
+    assert all(found[:4]) and found[4:] == [None] * 26 and "steeper than a robot drives" in found[0]
+    one = flat.copy()  # one bad camera between two good runs: only it goes
+    one[15, 2] = 1.5
+    assert [k for k, f in enumerate(steep_segments(one, 0.3)) if f] == [15]
