@@ -62,13 +62,17 @@ def source_kind(source: Path) -> str:
     return "video"  # any other file: OpenCV may decode it, and scan_video says clearly if not
 
 
+def _source_files(source: Path) -> list[Path]:
+    """The file itself, or a folder's files (not its subfolders) by name."""
+    return [source] if source.is_file() else sorted(p for p in source.iterdir() if p.is_file())
+
+
 def fingerprint(source: Path) -> str:
     """A hash of the names and sizes of the source's files and of 4 KiB at the start, middle and
     end of each: a copied or touched source (new modification times) is the same source, an
     edited or replaced file is not, and a video of gigabytes is not read whole."""
-    files = [source] if source.is_file() else sorted(p for p in source.iterdir() if p.is_file())
     h = hashlib.sha1()
-    for p in files:
+    for p in _source_files(source):
         size = p.stat().st_size
         h.update(f"{p.name}\0{size}\n".encode())
         with p.open("rb") as f:
@@ -80,9 +84,8 @@ def fingerprint(source: Path) -> str:
 
 def _old_fingerprint(source: Path) -> str:
     """The fingerprint of versions ingested before 2026-12-16 (names, sizes, modification times)."""
-    files = [source] if source.is_file() else sorted(p for p in source.iterdir() if p.is_file())
     h = hashlib.sha1()
-    for p in files:
+    for p in _source_files(source):
         st = p.stat()
         h.update(f"{p.name}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
     return h.hexdigest()

@@ -17,6 +17,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from reconstruction.align import camera_centers
+
 
 def floor_homography(K_a: np.ndarray, cam_a_from_world: np.ndarray, K_b: np.ndarray,
                      cam_b_from_world: np.ndarray) -> np.ndarray | None:
@@ -81,7 +83,7 @@ def floor_depth_evidence(depth: np.ndarray, K: np.ndarray, cam_from_world: np.nd
     """
     h, w = depth.shape
     up = cam_from_world[:, 2]  # world +Z in camera coordinates
-    height = float(-(cam_from_world[:, :3].T @ cam_from_world[:, 3])[2])
+    height = float(camera_centers(cam_from_world[None])[0, 2])
     u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
     rays = np.linalg.inv(K) @ np.stack([u.ravel(), v.ravel(), np.ones(u.size)])  # z = 1
     down = (up @ rays).reshape(h, w)  # < 0: the ray descends and meets the floor

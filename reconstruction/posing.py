@@ -8,7 +8,14 @@ from pathlib import Path
 
 import numpy as np
 
-from reconstruction.align import AlignConfig, Alignment, align, transform_cameras, transform_points
+from reconstruction.align import (
+    AlignConfig,
+    Alignment,
+    align,
+    camera_centers,
+    transform_cameras,
+    transform_points,
+)
 from reconstruction.sfm import SfmConfig, SparseModel, run_sfm
 
 
@@ -36,11 +43,10 @@ def pose_drive(image_dir: Path, names: list[str], work_dir: Path, sfm: SfmConfig
     """
     model = run_sfm(image_dir, names, work_dir, sfm, progress)
     order = sorted(model.cam_from_world)
-    centres = np.stack([-(model.cam_from_world[i][:, :3].T @ model.cam_from_world[i][:, 3]) for i in order])
+    centres = camera_centers(np.stack([model.cam_from_world[i] for i in order]))
     for i, jump in zip(order, off_path(centres, np.array(order))):
         if jump is not None:  # a wrong registration: worse than none (its depth would land elsewhere in the map)
-            del model.cam_from_world[i]
-            model.unregistered[i] = f"its pose is off the drive's path ({jump:.0f} steps from its neighbours)"
+            _unregister(model, i, f"{jump:.0f} steps from its neighbours")
     order = sorted(model.cam_from_world)
     cams_sfm = np.stack([model.cam_from_world[i] for i in order])
     times = None
@@ -49,15 +55,19 @@ def pose_drive(image_dir: Path, names: list[str], work_dir: Path, sfm: SfmConfig
     a = align(cams_sfm, model.points, times, alignment)
     cams = transform_cameras(cams_sfm, a.world_from_sfm)
     if a.scale_source == "camera_height":  # a robot's fixed mount: the camera cannot climb or drop steeply
-        centres = np.einsum("nji,nj->ni", -cams[:, :, :3], cams[:, :, 3])
-        keep = np.ones(len(order), bool)
-        for k, why in enumerate(steep_segments(centres, alignment.camera_height_m)):
-            if why is not None:
-                keep[k] = False
-                del model.cam_from_world[order[k]]
-                model.unregistered[order[k]] = f"its pose is off the drive's path ({why})"
+        why = steep_segments(camera_centers(cams), alignment.camera_height_m)
+        for i, w in zip(order, why):
+            if w is not None:
+                _unregister(model, i, w)
+        keep = np.array([w is None for w in why])
         order, cams = [i for i, k in zip(order, keep) if k], cams[keep]
     return PosedDrive(model, a, order, cams, transform_points(model.points, a.world_from_sfm))
+
+
+def _unregister(model: SparseModel, idx: int, why: str) -> None:
+    """Take frame ``idx``'s pose out of the model, a wrong registration, with the reason."""
+    del model.cam_from_world[idx]
+    model.unregistered[idx] = f"its pose is off the drive's path ({why})"
 
 
 def off_path(centres: np.ndarray, idx: np.ndarray, max_steps: float = 3.0) -> list[float | None]:

@@ -53,7 +53,7 @@ class Session:
         #: The last map click: (point (3,), the frames that saw it), or None.
         self.last_selection: tuple[np.ndarray, list[int]] | None = None
         self._last_node_click = 0.0
-        self.picker, self.picker_vertex = MeshPicker(np.zeros((0, 3)), np.zeros((0, 3))), np.zeros(0, np.int64)
+        self.picker, self.picker_vertex = _no_picker()
         self._picker_key: tuple | None = None
         self._points_pick = np.zeros(0, np.int64)
         self._faces_shown = 0
@@ -189,7 +189,7 @@ class Session:
             # Clicks hit what this browser shows (not the hidden ceiling above the cut).
             self._picker_key = shown_key
             if disp is None:
-                self.picker, self.picker_vertex = MeshPicker(np.zeros((0, 3)), np.zeros((0, 3))), np.zeros(0, np.int64)
+                self.picker, self.picker_vertex = _no_picker()
             else:
                 shown = self.shown(disp.labels, disp.xyz)
                 sub = disp.subset(shown)
@@ -355,3 +355,8 @@ class Session:
     def notify(self, title: str, body: str, error: bool = False) -> None:
         self.client.add_notification(title, body, auto_close_seconds=None if error else 4.0,
                                      color="red" if error else None)
+
+
+def _no_picker() -> tuple[MeshPicker, np.ndarray]:
+    """A picker that hits nothing, and its (0,) display-vertex map: no mesh shown."""
+    return MeshPicker(np.zeros((0, 3)), np.zeros((0, 3))), np.zeros(0, np.int64)
