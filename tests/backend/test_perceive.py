@@ -39,24 +39,27 @@ def test_perceive_stage_stores_every_module_and_resumes(small_drive, tmp_path, c
     out = capsys.readouterr()
     assert "perceive: done" in out.out and "marker from the killed run" in out.err
     rows = _detections(ws)
+    # The first posed frame but the marker's (the pose stage leaves out a frame SfM posed off the drive's path).
+    with store.reader() as con:
+        f = con.execute("SELECT min(idx) FROM frames WHERE registered AND idx <> 3").fetchone()[0]
     modules = {(i, m) for i, m, *_ in rows}
-    assert {m for i, m in modules if i == 0} == {"floor", "vp", "gap", "dispersion", "depth", "fused"}
+    assert {m for i, m in modules if i == f} == {"floor", "vp", "gap", "dispersion", "depth", "fused"}
     assert [r for r in rows if r[0] == 3] == [(3, "fused", None, None, '{"error": "marker from the killed run"}', None)]
     fused = {i: (verdict, json.loads(values), artifact) for i, m, verdict, _, values, artifact in rows if m == "fused"}
     vp = {i: json.loads(values) for i, m, _, _, values, _ in rows if m == "vp"}
-    assert fused[0][1]["modules"] == [fused[0][1]["modules"][0], fused[0][1]["modules"][1], fused[0][1]["modules"][2]]
-    assert vp[0]["horizon_source"] == "hint"  # from the pose: the world is Z up
+    assert fused[f][1]["modules"] == [fused[f][1]["modules"][0], fused[f][1]["modules"][1], fused[f][1]["modules"][2]]
+    assert vp[f]["horizon_source"] == "hint"  # from the pose: the world is Z up
     depth = {i: json.loads(values) for i, m, _, _, values, _ in rows if m == "depth"}
-    assert depth[0]["depth_source"] == "drive+geometric" and depth[0]["metric"]  # the depth stage's map
-    # The horizon of frame 0's stored pose (the pose's own accuracy is tests/backend/test_demo.py's).
+    assert depth[f]["depth_source"] == "drive+geometric" and depth[f]["metric"]  # the depth stage's map
+    # The horizon of frame f's stored pose (the pose's own accuracy is tests/backend/test_demo.py's).
     store = Workspace(ws).store()
     with store.reader() as con:
-        pose, params = con.execute("SELECT cam_from_world, camera_params FROM frames WHERE idx = 0").fetchone()
+        pose, params = con.execute("SELECT cam_from_world, camera_params FROM frames WHERE idx = ?", [f]).fetchone()
     expected = horizon_row(np.asarray(pose).reshape(3, 4), params[1], params[3])  # PINHOLE fx, fy, cx, cy
-    assert vp[0]["horizon_v"] == pytest.approx(expected / fused[0][1]["scale"])
-    labels = cv2.imread(str(version_dir / next(a for i, m, *_, a in rows if m == "floor" and i == 0)), -1)
+    assert vp[f]["horizon_v"] == pytest.approx(expected / fused[f][1]["scale"])
+    labels = cv2.imread(str(version_dir / next(a for i, m, *_, a in rows if m == "floor" and i == f)), -1)
     assert labels.shape == (240, 320) and set(np.unique(labels)) <= {0, 1, 4}
-    assert (version_dir / fused[0][2]).exists() and not cache.exists()
+    assert (version_dir / fused[f][2]).exists() and not cache.exists()
     assert main(["--workspace", str(ws), "process", "s", "v1", "--until", "perceive"]) == 0
     assert "perceive: already done" in capsys.readouterr().out
     # New frames: the old detections and their files go with the old frames.
