@@ -24,6 +24,15 @@ def fused_ws(small_drive, tmp_path_factory):
     return ws
 
 
+def _posed(ws) -> int:
+    """Frames the pose stage registered: 14, or fewer when it left out frames SfM posed off the path."""
+    store = Workspace(ws).store()
+    with store.reader() as con:
+        n = con.execute("SELECT count(*) FROM frames WHERE registered").fetchone()[0]
+    assert n >= 10
+    return n
+
+
 def test_depth_and_fuse_stages_store_the_map(fused_ws):
     import open3d as o3d
     from plyfile import PlyData
@@ -33,9 +42,10 @@ def test_depth_and_fuse_stages_store_the_map(fused_ws):
         depth = con.execute("SELECT count(*), avg(valid_fraction), min(width), max(width) FROM depth_maps").fetchone()
         row = con.execute("SELECT voxel_m, frames, vertices, faces, points, mesh_path, cloud_path, seen_path, labels "
                           "FROM maps").fetchone()
-    assert depth[0] == 14 and depth[1] > 0.5 and depth[2] == depth[3] == 320  # measured 0.67-0.8 (SfM varies)
+    posed = _posed(fused_ws)
+    assert depth[0] == posed and depth[1] > 0.5 and depth[2] == depth[3] == 320  # measured 0.67-0.8 (SfM varies)
     voxel, frames, n_vertices, n_faces, n_points, mesh_path, cloud_path, seen_path, labels = row
-    assert 0.005 <= voxel <= 0.05 and frames == 14 and n_vertices > 1000 and n_faces > 1000
+    assert 0.005 <= voxel <= 0.05 and frames == posed and n_vertices > 1000 and n_faces > 1000
     vdir = Workspace(fused_ws).version_dir("s", "v1")
     mesh = o3d.io.read_triangle_mesh(str(vdir / mesh_path))
     assert len(mesh.vertices) == n_vertices and len(mesh.triangles) == n_faces
@@ -68,7 +78,7 @@ def test_export_glb_has_label_nodes_y_up_and_metres(fused_ws, tmp_path, capsys):
     sidecar = json.loads((tmp_path / "map.json").read_text())
     # Every registered frame (SfM leaves out one now and then whose pose jumps off the path: see
     # reconstruction.posing.off_path), its camera at the robot's height: y = 0.3 in glTF's frame.
-    assert len(sidecar["frames"]) >= 13 and "Y up" in sidecar["coordinate_frame"]
+    assert len(sidecar["frames"]) == _posed(fused_ws) and "Y up" in sidecar["coordinate_frame"]
     heights = np.array([f["world_from_cam"][1][3] for f in sidecar["frames"]])
     assert np.median(heights) == pytest.approx(0.3, abs=0.03) and np.all(np.abs(heights - 0.3) < 0.3)
     # Never overwritten unless asked.
@@ -117,7 +127,7 @@ def test_depth_stage_with_a_depth_anything_model(fused_ws, tmp_path):
     results = process(Workspace(fused_ws), "s", "v1", configs={"depth": DepthConfig(backend="depth-anything-v2",
                                                                                    model=str(model))}, until="depth")
     summary = results["depth"]
-    assert summary["backend"] == "depth-anything-v2" and summary["with_depth"] + summary["failed"] == 14
+    assert summary["backend"] == "depth-anything-v2" and summary["with_depth"] + summary["failed"] == _posed(fused_ws)
     assert summary["with_depth"] >= 10
     store = Workspace(fused_ws).store()
     with store.reader() as con:
