@@ -16,7 +16,7 @@ from reconstruction.align import (
     transform_cameras,
     transform_points,
 )
-from reconstruction.sfm import SfmConfig, SparseModel, run_sfm
+from reconstruction.sfm import SfmConfig, SparseModel, reregister, run_sfm
 
 
 @dataclass
@@ -42,32 +42,52 @@ def pose_drive(image_dir: Path, names: list[str], work_dir: Path, sfm: SfmConfig
         reconstruction.sfm.SfmError: when almost nothing registers.
     """
     model = run_sfm(image_dir, names, work_dir, sfm, progress)
+    wrong = _wrong_registrations(model, timestamps, alignment)
+    if wrong:  # register them again against the rest of the drive; keep that when it poses more right
+        if progress:
+            progress("registering again", 0, len(wrong))
+        again = reregister(image_dir, work_dir, sfm, model, sorted(wrong))
+        still = _wrong_registrations(again, timestamps, alignment)
+        if len(again.cam_from_world) - len(still) >= len(model.cam_from_world) - len(wrong):
+            for i, why in wrong.items():
+                if i not in again.cam_from_world:
+                    again.unregistered[i] = f"its pose was off the drive's path ({why}) and it did not register again"
+            model, wrong = again, still
+    for i, why in wrong.items():  # a wrong registration is worse than none: its depth would land elsewhere
+        del model.cam_from_world[i]
+        model.unregistered[i] = f"its pose is off the drive's path ({why})"
     order = sorted(model.cam_from_world)
-    centres = camera_centers(np.stack([model.cam_from_world[i] for i in order]))
-    for i, jump in zip(order, off_path(centres, np.array(order))):
-        if jump is not None:  # a wrong registration: worse than none (its depth would land elsewhere in the map)
-            _unregister(model, i, f"{jump:.0f} steps from its neighbours")
-    order = sorted(model.cam_from_world)
+    a, cams = _aligned(model, order, timestamps, alignment)
+    return PosedDrive(model, a, order, cams, transform_points(model.points, a.world_from_sfm))
+
+
+def _aligned(model: SparseModel, order: list[int], timestamps: list[float | None] | None, alignment: AlignConfig
+             ) -> tuple[Alignment, np.ndarray]:
+    """The alignment of ``model``'s cameras ``order`` (timestamps used when each of them has
+    one) and their (len(order), 3, 4) world poses."""
     cams_sfm = np.stack([model.cam_from_world[i] for i in order])
     times = None
     if timestamps is not None and all(timestamps[i] is not None for i in order):
         times = np.array([timestamps[i] for i in order], float)
     a = align(cams_sfm, model.points, times, alignment)
-    cams = transform_cameras(cams_sfm, a.world_from_sfm)
+    return a, transform_cameras(cams_sfm, a.world_from_sfm)
+
+
+def _wrong_registrations(model: SparseModel, timestamps: list[float | None] | None, alignment: AlignConfig
+                         ) -> dict[int, str]:
+    """Frames of ``model`` whose pose is off the drive's path, with why: a jump off the path
+    (:func:`off_path`), and on a robot drive (scale from the camera height) a climb or drop no
+    robot makes (:func:`steep_segments`, on the cameras left by the first test)."""
+    order = sorted(model.cam_from_world)
+    jumps = off_path(camera_centers(np.stack([model.cam_from_world[i] for i in order])), np.array(order))
+    wrong = {i: f"{jump:.0f} steps from its neighbours" for i, jump in zip(order, jumps) if jump is not None}
+    order = [i for i in order if i not in wrong]
+    a, cams = _aligned(model, order, timestamps, alignment)
     if a.scale_source == "camera_height":  # a robot's fixed mount: the camera cannot climb or drop steeply
-        why = steep_segments(camera_centers(cams), alignment.camera_height_m)
-        for i, w in zip(order, why):
-            if w is not None:
-                _unregister(model, i, w)
-        keep = np.array([w is None for w in why])
-        order, cams = [i for i, k in zip(order, keep) if k], cams[keep]
-    return PosedDrive(model, a, order, cams, transform_points(model.points, a.world_from_sfm))
-
-
-def _unregister(model: SparseModel, idx: int, why: str) -> None:
-    """Take frame ``idx``'s pose out of the model, a wrong registration, with the reason."""
-    del model.cam_from_world[idx]
-    model.unregistered[idx] = f"its pose is off the drive's path ({why})"
+        for i, why in zip(order, steep_segments(camera_centers(cams), alignment.camera_height_m)):
+            if why is not None:
+                wrong[i] = why
+    return wrong
 
 
 def off_path(centres: np.ndarray, idx: np.ndarray, max_steps: float = 3.0) -> list[float | None]:

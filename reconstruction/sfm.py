@@ -215,11 +215,47 @@ def run_sfm(image_dir: Path, names: list[str], work_dir: Path, cfg: SfmConfig = 
         stamp.write_text(key)
     t2 = time.perf_counter()
     models = _map(db_path, image_dir, work_dir / "sparse", cfg, names, progress)
-    models = _complete(db_path, image_dir, work_dir, models, len(names))
+    models = _complete(db_path, image_dir, work_dir, models, len(names), cfg)
     timings["map_s"] = time.perf_counter() - t2
-    model = _to_sparse_model(db_path, image_dir, names, models)
+    model = _to_sparse_model(db_path, image_dir, names, models, work_dir / "model")
     model.timings, model.pairs = timings, pairs
     return model
+
+
+def reregister(image_dir: Path, work_dir: Path, cfg: SfmConfig, model: SparseModel, frames: list[int]
+               ) -> SparseModel:
+    """Take ``frames`` (frame indices) out of ``model``, the last :func:`run_sfm` result of
+    ``work_dir``, and register them again against the rest of it.
+
+    For frames the mapper posed wrongly: on a short, straight drive it sometimes starts from a
+    pair of frames with little parallax at one end, and the first frames keep a pose off the
+    drive even after bundle adjustment. Without them (and their points) the rest of the drive
+    is right, and registered again against it they fit (the 14-frame test drive: 4 frames
+    1.7 m up, all back on the path). Frames it cannot register again stay unregistered.
+
+    Returns:
+        The new model (also written to ``work_dir/model``); its timings add ``reregister_s``.
+    """
+    rec = pycolmap.Reconstruction(work_dir / "model")
+    drop = {model.names[i] for i in frames}
+    for im in list(rec.images.values()):
+        if im.name in drop and im.has_pose:
+            rec.deregister_frame(im.frame_id)
+    start, out = work_dir / "reregister-start", work_dir / "reregister"
+    for d in (start, out):
+        shutil.rmtree(d, ignore_errors=True)
+        d.mkdir()
+    rec.write(start)
+    opts = _incremental_options(cfg)
+    opts.multiple_models = False
+    db_path = work_dir / "database.db"
+    t0 = time.perf_counter()
+    models = pycolmap.incremental_mapping(db_path, image_dir, out, opts, input_path=start) or {0: rec}
+    best = max(models.values(), key=lambda m: m.num_reg_images())
+    result = _to_sparse_model(db_path, image_dir, model.names, {0: best}, work_dir / "model")
+    result.timings = {**model.timings, "reregister_s": time.perf_counter() - t0}
+    result.pairs, result.other_models = model.pairs, model.other_models
+    return result
 
 
 def _map(db_path: Path, image_dir: Path, out: Path, cfg: SfmConfig, names: list[str],
@@ -231,11 +267,7 @@ def _map(db_path: Path, image_dir: Path, out: Path, cfg: SfmConfig, names: list[
         if progress:
             progress("mapping (global)", 0, len(names))
         return pycolmap.global_mapping(db_path, image_dir, out, opts)
-    opts = pycolmap.IncrementalPipelineOptions()
-    refine = cfg.intrinsics is None if cfg.refine_intrinsics is None else cfg.refine_intrinsics
-    opts.mapper.init_min_tri_angle = cfg.init_min_tri_angle_deg
-    opts.ba_refine_focal_length = refine
-    opts.ba_refine_extra_params = refine
+    opts = _incremental_options(cfg)
     registered = [0]
 
     def next_image() -> None:
@@ -247,8 +279,18 @@ def _map(db_path: Path, image_dir: Path, out: Path, cfg: SfmConfig, names: list[
                                         next_image_callback=next_image)
 
 
+def _incremental_options(cfg: SfmConfig) -> pycolmap.IncrementalPipelineOptions:
+    """The incremental mapper's options for ``cfg`` (initial pair, intrinsics refinement)."""
+    opts = pycolmap.IncrementalPipelineOptions()
+    refine = cfg.intrinsics is None if cfg.refine_intrinsics is None else cfg.refine_intrinsics
+    opts.mapper.init_min_tri_angle = cfg.init_min_tri_angle_deg
+    opts.ba_refine_focal_length = refine
+    opts.ba_refine_extra_params = refine
+    return opts
+
+
 def _complete(db_path: Path, image_dir: Path, work_dir: Path, models: dict[int, pycolmap.Reconstruction],
-              n_frames: int) -> dict[int, pycolmap.Reconstruction]:
+              n_frames: int, cfg: SfmConfig) -> dict[int, pycolmap.Reconstruction]:
     """Register what the mapper left out into its largest model, with relaxed pose thresholds.
 
     The mapper starts a new model when a frame fails its (strict) registration test, and the
@@ -261,7 +303,7 @@ def _complete(db_path: Path, image_dir: Path, work_dir: Path, models: dict[int, 
     best_key = max(models, key=lambda k: models[k].num_reg_images())
     if models[best_key].num_reg_images() == n_frames:
         return models
-    opts = pycolmap.IncrementalPipelineOptions()
+    opts = _incremental_options(cfg)
     opts.multiple_models = False
     opts.mapper.abs_pose_min_num_inliers = 15
     opts.mapper.abs_pose_min_inlier_ratio = 0.15
@@ -311,8 +353,10 @@ def _diagnose(db_path: Path, image_dir: Path, names: list[str], in_other: dict[s
     return out
 
 
-def _to_sparse_model(db_path: Path, image_dir: Path, names: list[str], models: dict[int, pycolmap.Reconstruction]
-                     ) -> SparseModel:
+def _to_sparse_model(db_path: Path, image_dir: Path, names: list[str], models: dict[int, pycolmap.Reconstruction],
+                     keep: Path) -> SparseModel:
+    """The largest of ``models`` as a :class:`SparseModel` (also written to the folder ``keep``),
+    the others counted; raises :class:`SfmError` when it poses too little of the drive."""
     index = {name: i for i, name in enumerate(names)}
     ranked = sorted(models.values(), key=lambda m: (m.num_reg_images(), m.num_points3D()), reverse=True)
     best = ranked[0] if ranked else None
@@ -334,6 +378,9 @@ def _to_sparse_model(db_path: Path, image_dir: Path, names: list[str], models: d
     registered_fraction = len(cam_from_world) / max(1, len(names))
     if best is None or len(cam_from_world) < 3 or registered_fraction < 0.3:
         raise SfmError(_failure_message(names, unregistered, len(cam_from_world)))
+    shutil.rmtree(keep, ignore_errors=True)
+    keep.mkdir(parents=True)
+    best.write(keep)
     camera = next(iter(best.cameras.values()))
     pts, cols, errs, tp, tf, tuv = [], [], [], [], [], []
     frame_err: dict[int, list[float]] = {}

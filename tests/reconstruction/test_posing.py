@@ -1,0 +1,47 @@
+"""The pose stage's SfM on a short straight drive: wrong registrations are registered again."""
+
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+
+import reconstruction.posing as posing
+from reconstruction.align import AlignConfig, camera_centers
+from reconstruction.sfm import SfmConfig, SparseModel, run_sfm
+
+
+def test_frames_posed_off_the_path_are_registered_again(small_drive, tmp_path, monkeypatch):
+    # SfM sometimes starts such a drive from two of its first frames and leaves frames 0-3
+    # 1.7 m up for good; stand that in by lifting frames 0-2 of a right model by 1.7 m
+    # (in SfM units: the drive's step is 0.295 m).
+    src = tmp_path / "drive"
+    src.mkdir()
+    names = [f"frame-{i:06d}.color.png" for i in range(14)]
+    for n in names:
+        shutil.copy(small_drive / "v1" / n, src / n)
+    K = np.loadtxt(small_drive / "v1" / "camera-intrinsics.txt")
+    cfg = SfmConfig(intrinsics=(K[0, 0], K[1, 1], K[0, 2], K[1, 2]), camera_model="PINHOLE")
+
+    def lifted(image_dir, names, work_dir, sfm, progress=None) -> SparseModel:
+        model = run_sfm(image_dir, names, work_dir, sfm, progress)
+        centres = camera_centers(np.stack([model.cam_from_world[i] for i in sorted(model.cam_from_world)]))
+        step = float(np.median(np.linalg.norm(np.diff(centres, axis=0), axis=1)))
+        up = -model.cam_from_world[5][1, :3]  # the camera's -y axis, near the world's up
+        for i in range(3):
+            R, t = model.cam_from_world[i][:, :3], model.cam_from_world[i][:, 3]
+            model.cam_from_world[i] = np.c_[R, t - R @ (up * step * 1.7 / 0.295)]  # centre moved by +up
+        return model
+
+    monkeypatch.setattr(posing, "run_sfm", lifted)
+    steps: list[str] = []
+    posed = posing.pose_drive(src, names, tmp_path / "sfm", cfg, AlignConfig(),
+                              progress=lambda step, done, total: steps.append(step))
+    assert "registering again" in steps
+    assert posed.registered == list(range(14)) and not posed.model.unregistered
+    centres = camera_centers(posed.cam_from_world)
+    truth = np.array([np.loadtxt(small_drive / "v1" / f"frame-{i:06d}.pose.txt")[:3, 3] for i in range(14)])
+    assert np.abs(centres[:, 2] - 0.3).max() < 0.03  # back at the robot's camera height
+    steps_m = np.linalg.norm(np.diff(centres, axis=0), axis=1)
+    assert np.abs(steps_m - np.linalg.norm(np.diff(truth, axis=0), axis=1)).max() < 0.03
+    assert "reregister_s" in posed.model.timings and "extract_s" in posed.model.timings
