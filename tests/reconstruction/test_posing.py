@@ -6,7 +6,7 @@ import shutil
 
 import numpy as np
 
-import reconstruction.posing as posing
+from reconstruction import posing
 from reconstruction.align import AlignConfig, camera_centers
 from reconstruction.sfm import SfmConfig, SparseModel, run_sfm
 
