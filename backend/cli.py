@@ -112,7 +112,8 @@ def _pose_config(args: argparse.Namespace, camera_height_default: float | None):
 
     cfg = PoseConfig()
     height = camera_height_default if args.camera_height is None else args.camera_height
-    sfm = replace(cfg.sfm, mapper=args.mapper, matcher=args.matcher)
+    sfm = replace(cfg.sfm, mapper=args.mapper, matcher=args.matcher,
+                  refine_intrinsics=True if args.refine_intrinsics else None)
     if args.intrinsics is not None:
         sfm = replace(sfm, intrinsics=args.intrinsics, camera_model="PINHOLE")
     return replace(cfg, sfm=sfm,
@@ -337,6 +338,10 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--intrinsics", type=_intrinsics, metavar="FX,FY,CX,CY",
                        help="known pinhole intrinsics in pixels (default: camera-intrinsics.txt beside the frames, "
                             "else self-calibrated)")
+        p.add_argument("--refine-intrinsics", action="store_true",
+                       help="refine the known intrinsics in bundle adjustment: for a K that is only near (a phone's "
+                            "nominal K; 7-Scenes gives its depth camera's focal length, 585 px, for the colour frames, "
+                            "whose SfM refines it to ~545 px)")
         p.add_argument("--mapper", choices=("incremental", "global"), default="incremental")
         p.add_argument("--matcher", choices=("auto", "sequential", "exhaustive"), default="auto")
 

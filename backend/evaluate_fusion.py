@@ -4,12 +4,16 @@ The sequence (``frame-N.color.*``, ``frame-N.depth.png`` in millimetres, ``frame
 camera-to-world, ``camera-intrinsics.txt``; the demo drive adds ``drive.json`` with its meshes
 and ``frame-N.label.png``) runs through the whole pipeline in a scratch workspace: our poses,
 our depth, our labels, no ground-truth depth. Our map is brought into the ground truth's frame
-by the Sim(3) (Umeyama) of the camera centres, then:
+by the Sim(3) (Umeyama) of the cameras (their centres and points along their axes:
+:func:`reconstruction.pose_metrics.camera_alignment`), then:
 
 - ``accuracy_median_m``: median distance from our mesh vertices to the reference surface: the
   demo's exact meshes, else a mesh fused by our TSDF from the ground-truth depth and poses;
 - ``completeness_5cm``: share of the ground-truth visible surface (every frame's ground-truth
   depth back-projected, thinned to 2 cm) within 5 cm of our mesh;
+- ``accuracy_icp_median_m``, ``completeness_icp_5cm``: the same after the camera alignment is
+  refined by ICP of our mesh onto the reference (with scale; ``icp_scale``, ``icp_rotation_deg``
+  say how far it moved): what is left is the surfaces' own error, not the trajectory's drift;
 - ``fusion_check_median_m``: the ground-truth depth through our fusion, against the exact
   meshes (demo) or the raw back-projected depth (checks the fusion alone);
 - ``label_accuracy``: per map label, the share of our vertices whose nearest ground-truth visible
@@ -44,7 +48,7 @@ from reconstruction.fusion import (
     integrate,
     voxel_size,
 )
-from reconstruction.pose_metrics import umeyama
+from reconstruction.pose_metrics import camera_alignment
 
 SITE, VERSION = "eval", "sequence"
 
@@ -102,6 +106,20 @@ def _distances(points: np.ndarray, vertices: np.ndarray | None = None, faces: np
     return scene.compute_distance(o3d.core.Tensor(points.astype(np.float32))).numpy()
 
 
+def _icp_sim3(source: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """(4, 4) Sim(3) that moves the points ``source`` (N, 3) onto ``target`` (M, 3), metres:
+    point-to-point ICP with scale on 2 cm voxels, from 20 to 5 cm of correspondence distance."""
+    import open3d as o3d
+    reg = o3d.pipelines.registration
+    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(source)).voxel_down_sample(0.02)
+    dst = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(target)).voxel_down_sample(0.02)
+    T = np.eye(4)
+    for dist in (0.2, 0.1, 0.05):
+        T = reg.registration_icp(src, dst, dist, T, reg.TransformationEstimationPointToPoint(with_scaling=True),
+                                 reg.ICPConvergenceCriteria(max_iteration=50)).transformation
+    return T
+
+
 def eval_fusion(folder: Path, *, stride: int = 1, limit: int | None = None, depth: DepthConfig = DepthConfig(),
                 pose: PoseConfig = PoseConfig(), perceive: PerceiveConfig = PerceiveConfig(),
                 fuse: FuseConfig = FuseConfig(), work_dir: Path | None = None) -> dict:
@@ -146,8 +164,7 @@ def eval_fusion(folder: Path, *, stride: int = 1, limit: int | None = None, dept
     summary = json.loads(summary)
     order = [f[0] for f in frames]
     cams = np.stack([np.asarray(f[1], float).reshape(3, 4) for f in frames])
-    centres = -np.einsum("nji,nj->ni", cams[:, :, :3], cams[:, :, 3])
-    s, R, t = umeyama(centres, seq.world_from_cam[order][:, :3, 3])
+    s, R, t = camera_alignment(cams, seq.world_from_cam[order])
     vertices = (s * ours.xyz.astype(np.float64) @ R.T + t)
 
     fx, fy, cx, cy = seq.intrinsics
@@ -171,6 +188,11 @@ def eval_fusion(folder: Path, *, stride: int = 1, limit: int | None = None, dept
         check, _ = cKDTree(_thin(raw, None, voxel / 2)[0]).query(reference.vertices, distance_upper_bound=1.0)
         reference_kind = "ground-truth depth fused by our TSDF"
     comp = _distances(visible, vertices, ours.faces)
+    icp = _icp_sim3(vertices, reference.vertices)
+    refined = vertices @ icp[:3, :3].T + icp[:3, 3]
+    acc_icp = (_distances(refined, meshes=meshes) if meshes is not None
+               else _distances(refined, reference.vertices, reference.faces))
+    comp_icp = _distances(visible, refined, ours.faces)
 
     label_accuracy = completeness_by_label = None
     if visible_labels is not None:
@@ -189,6 +211,9 @@ def eval_fusion(folder: Path, *, stride: int = 1, limit: int | None = None, dept
         "dataset": str(folder), "frames": len(seq.names), "registered": len(order),
         "accuracy_median_m": float(np.median(acc)), "accuracy_p90_m": float(np.percentile(acc, 90)),
         "completeness_5cm": float(np.mean(comp < 0.05)), "completeness_2cm": float(np.mean(comp < 0.02)),
+        "accuracy_icp_median_m": float(np.median(acc_icp)), "completeness_icp_5cm": float(np.mean(comp_icp < 0.05)),
+        "icp_scale": float(np.cbrt(np.linalg.det(icp[:3, :3]))),
+        "icp_rotation_deg": float(np.degrees(np.arccos(np.clip((np.trace(icp[:3, :3]) / np.cbrt(np.linalg.det(icp[:3, :3])) - 1) / 2, -1, 1)))),
         "completeness_5cm_by_label": completeness_by_label,
         "fusion_check_median_m": float(np.median(check[np.isfinite(check)])), "reference": reference_kind,
         "label_accuracy": label_accuracy, "sim3_scale": float(s), "voxel_m": summary["voxel_m"],
@@ -207,6 +232,8 @@ def format_fusion(r: dict) -> str:
         ("accuracy (median, p90)", f"{r['accuracy_median_m'] * 100:.2f} cm, {r['accuracy_p90_m'] * 100:.2f} cm "
                                    f"to the {r['reference']}"),
         ("completeness", f"{r['completeness_5cm']:.1%} within 5 cm, {r['completeness_2cm']:.1%} within 2 cm"),
+        ("after ICP refinement", (f"{r['accuracy_icp_median_m'] * 100:.2f} cm median, {r['completeness_icp_5cm']:.1%} "
+                                  f"within 5 cm (moved {r['icp_rotation_deg']:.1f} deg, scale {r['icp_scale']:.3f})")),
         ("fusion alone (GT depth)", f"{r['fusion_check_median_m'] * 100:.2f} cm median"),
         ("label accuracy", "n/a" if lab is None else ", ".join(
             f"{k} {v:.1%}" for k, v in lab.items() if v is not None)),

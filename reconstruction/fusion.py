@@ -224,6 +224,7 @@ class StructureConfig:
     wall_min_top_m: float = 2.0  #: a wall's cell has surface up to this height (objects end lower)
     ceiling_normal_z: float = -0.8  #: a ceiling faces down ...
     ceiling_min_z_m: float = 1.5  #: ... and lies above this
+    ceiling_band_m: float = 0.15  #: surface this near below its cell's ceiling is not a wall's
     obstacle_max_z_m: float = 2.0  #: what stands on the floor below this is an obstacle
     rule_confidence: float = 0.6  #: confidence of a label given by these rules alone
 
@@ -236,7 +237,8 @@ def refine_labels(positions: np.ndarray, normals: np.ndarray, fused: LabelFusion
     and a frame sees most objects only off its path. The aligned map knows more: the floor is
     z = 0 (what lies within ``floor_band_m`` above and ``floor_below_m`` below it, or is voted
     floor below ``floor_vote_band_m``); walls face sideways where the surface above the same
-    floor cell reaches wall height; the ceiling faces down from above; anything else standing below ``obstacle_max_z_m`` is an
+    floor cell reaches wall height (not counting what lies near that cell's ceiling); the
+    ceiling faces down from above; anything else standing below ``obstacle_max_z_m`` is an
     obstacle (a picture on a wall is part of the wall). Walls take precedence, then the floor,
     the ceiling, perception's obstacle votes, and what stands on the floor. Confidence: the final
     label's share of the frames' votes, at least ``rule_confidence`` where a rule gave the label.
@@ -259,8 +261,17 @@ def refine_labels(positions: np.ndarray, normals: np.ndarray, fused: LabelFusion
     cell = np.floor(positions[:, :2] / cfg.wall_cell_m).astype(np.int64)
     _, col = np.unique(cell, axis=0, return_inverse=True)
     col = col.ravel()
-    top = np.full(col.max() + 1 if len(col) else 0, -np.inf)
-    np.maximum.at(top, col[~ceiling], z[~ceiling])
+    cells = col.max() + 1 if len(col) else 0
+    # The ceiling of each cell (mean height of its down-facing surface): what lies near it is
+    # ceiling, whatever its normal (a noisy ceiling has sideways-facing patches too), so it makes
+    # no wall of the cell below (a desk in a hall had 7 % of its surface called wall so).
+    ceil_sum, ceil_n = np.zeros(cells), np.zeros(cells)
+    np.add.at(ceil_sum, col[ceiling], z[ceiling])
+    np.add.at(ceil_n, col[ceiling], 1)
+    ceil_z = np.where(ceil_n > 0, ceil_sum / np.maximum(ceil_n, 1), np.inf)
+    below = ~ceiling & (z < ceil_z[col] - cfg.ceiling_band_m)
+    top = np.full(cells, -np.inf)
+    np.maximum.at(top, col[below], z[below])
     wall = side & (top[col] >= cfg.wall_min_top_m)
     perceived_obstacle = labels == Label.OBSTACLE
     perceived_floor = (labels == Label.FLOOR) & (np.abs(z) <= cfg.floor_vote_band_m)  # noisy far floor

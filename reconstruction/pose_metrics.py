@@ -24,6 +24,31 @@ def umeyama(source: np.ndarray, target: np.ndarray) -> tuple[float, np.ndarray, 
     return s, R, mu_t - s * R @ mu_s
 
 
+def camera_alignment(cam_from_world: np.ndarray, gt_world_from_cam: np.ndarray, reach: float = 0.5
+                     ) -> tuple[float, np.ndarray, np.ndarray]:
+    """Similarity (s, R, t) from an estimated world to the ground truth's, from whole cameras.
+
+    The camera centres alone leave the rotation about a nearly straight path (a hand-held
+    sweep, a corridor drive) loosely fixed: on 7-Scenes an ICP of the map onto the truth then
+    still turned it by 8 degrees. So each camera also contributes the points ``reach`` (ground
+    truth units) along its three axes, in both frames (ours scaled by the centres' first fit).
+
+    Args:
+        cam_from_world: (N, 3, 4) estimated cameras; gt_world_from_cam: (N, 4, 4) the truth's.
+    Returns:
+        (s, R, t) with gt ~ s R est + t.
+    """
+    R_est = cam_from_world[:, :, :3]
+    c_est = -np.einsum("nji,nj->ni", R_est, cam_from_world[:, :, 3])
+    c_gt = gt_world_from_cam[:, :3, 3]
+    s, _, _ = umeyama(c_est, c_gt)
+    axes_est = R_est  # row k of cam_from_world's rotation: camera axis k in world coordinates
+    axes_gt = np.transpose(gt_world_from_cam[:, :3, :3], (0, 2, 1))
+    src = np.concatenate([c_est] + [c_est + reach / s * axes_est[:, k] for k in range(3)])
+    dst = np.concatenate([c_gt] + [c_gt + reach * axes_gt[:, k] for k in range(3)])
+    return umeyama(src, dst)
+
+
 def ate_rmse(est_centers: np.ndarray, gt_centers: np.ndarray) -> tuple[float, tuple[float, np.ndarray, np.ndarray]]:
     """Absolute trajectory error (RMSE of camera centres, target units) after Sim(3) alignment.
 

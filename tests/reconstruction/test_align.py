@@ -9,7 +9,13 @@ import pytest
 
 from data.demo_drive import camera_pose
 from reconstruction.align import AlignConfig, align, camera_centers, camera_up, transform_cameras, transform_points
-from reconstruction.pose_metrics import ate_rmse, relative_rotation_error_deg, rotation_angle_deg
+from reconstruction.pose_metrics import (
+    ate_rmse,
+    camera_alignment,
+    relative_rotation_error_deg,
+    rotation_angle_deg,
+    umeyama,
+)
 
 
 def _random_similarity(rng: np.random.Generator) -> tuple[float, np.ndarray, np.ndarray]:
@@ -118,6 +124,22 @@ def test_pose_metrics():
     cams, _ = _scene(4.0, True)
     assert relative_rotation_error_deg(cams, cams) < 1e-6
     assert rotation_angle_deg(np.eye(3)) == pytest.approx(0.0)
+
+
+def test_camera_alignment_fixes_the_roll_a_straight_path_leaves_open():
+    # A straight drive: the centres alone do not say how the map turns about the path; with the
+    # cameras' axes the similarity is exact. Centres with 1 mm noise, as SfM's.
+    rng = np.random.default_rng(1)
+    gt_cams, _ = _scene(4.0, False)
+    s, R, t = _random_similarity(rng)
+    est = transform_cameras(gt_cams, np.linalg.inv(np.r_[np.c_[s * R, t], [[0, 0, 0, 1]]]))
+    noisy = est.copy()
+    noisy[:, :, 3] += rng.normal(0, 0.001 / s, (len(est), 3))
+    gt_world_from_cam = np.linalg.inv(np.concatenate([gt_cams, np.tile([[[0, 0, 0, 1.0]]], (len(gt_cams), 1, 1))], 1))
+    s2, R2, _ = camera_alignment(noisy, gt_world_from_cam)
+    assert s2 == pytest.approx(s, rel=1e-3) and rotation_angle_deg(R2 @ R.T) < 0.2
+    _, R3, _ = umeyama(camera_centers(noisy), gt_world_from_cam[:, :3, 3])
+    assert rotation_angle_deg(R3 @ R.T) > 5  # the centres alone: roll about the path is noise
 
 
 def test_off_path_finds_a_camera_that_jumps_and_spares_turns_ramps_and_gaps():

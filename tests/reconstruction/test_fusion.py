@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 
 from perception.labels import Label
 from reconstruction.fusion import (
+    MAP_LABELS,
     FusionConfig,
     FusionFrame,
+    LabelFusion,
     fuse_labels,
     integrate,
     refine_labels,
@@ -111,3 +115,31 @@ def test_label_fusion_votes_and_remembers_the_frames(room):
     assert np.mean(refined.labels[wall] == Label.WALL) > 0.9
     assert np.mean(refined.labels[floor] == Label.FLOOR) > 0.95
     assert np.mean(refined.labels[box_top] == Label.OBSTACLE) > 0.95
+
+
+def _grid(x: tuple[float, float], y: tuple[float, float], z: tuple[float, float], normal, step: float = 0.02):
+    """Points on an axis-aligned rectangle (one of x, y, z ranges is a single value) and their normals."""
+    axes = [np.arange(a, b + 1e-9, step) if b > a else np.array([a]) for a, b in (x, y, z)]
+    p = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    return p, np.tile(np.asarray(normal, float), (len(p), 1))
+
+
+def test_a_desk_under_a_noisy_ceiling_is_no_wall():
+    # A hall: floor, a wall at y = 3 up to the 2.8 m ceiling, a 0.72 m desk front at y = 1, and a
+    # ceiling of which every third patch faces sideways (as a fused ceiling's noise does).
+    parts = [_grid((0, 2), (0, 3), (0, 0), (0, 0, 1)), _grid((0, 2), (3, 3), (0.04, 2.8), (0, -1, 0)),
+             _grid((0.5, 1.5), (1, 1), (0.04, 0.72), (0, -1, 0))]
+    ceiling, normals = _grid((0, 2), (0, 3), (2.8, 2.8), (0, 0, -1))
+    normals[::3] = (1, 0, 0)
+    parts.append((ceiling, normals))
+    pos = np.vstack([p for p, _ in parts])
+    nrm = np.vstack([n for _, n in parts])
+    n = len(pos)
+    nothing = LabelFusion(np.full(n, Label.OTHER, np.uint8), np.zeros(n, np.float32), np.zeros(n + 1, np.int64),
+                          np.zeros(0, np.int32), np.zeros((n, len(MAP_LABELS)), np.float32))
+    labels = refine_labels(pos, nrm, nothing).labels
+    start = np.cumsum([0] + [len(p) for p, _ in parts])
+    floor, wall, desk, ceil = (labels[a:b] for a, b in itertools.pairwise(start))
+    assert np.all(floor == Label.FLOOR) and np.mean(wall == Label.WALL) > 0.98
+    assert np.all(desk == Label.OBSTACLE)  # the ceiling's sideways patches above it reach 2.8 m
+    assert not np.any(ceil[::3][(ceiling[::3, 1] < 2.8)] == Label.WALL)
