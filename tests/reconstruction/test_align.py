@@ -8,7 +8,14 @@ import numpy as np
 import pytest
 
 from data.demo_drive import camera_pose
-from reconstruction.align import AlignConfig, align, camera_centers, camera_up, transform_cameras, transform_points
+from reconstruction.align import (
+    AlignConfig,
+    align,
+    camera_centers,
+    camera_up,
+    transform_cameras,
+    transform_points,
+)
 from reconstruction.pose_metrics import (
     ate_rmse,
     camera_alignment,
