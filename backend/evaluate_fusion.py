@@ -44,6 +44,7 @@ from reconstruction.depth import scale_intrinsics
 from reconstruction.fusion import (
     _TO_MAP,
     MAP_LABELS,
+    FusionConfig,
     FusionFrame,
     integrate,
     voxel_size,
@@ -51,6 +52,9 @@ from reconstruction.fusion import (
 from reconstruction.pose_metrics import camera_alignment
 
 SITE, VERSION = "eval", "sequence"
+#: The ground-truth visible surface: what some frame sees within this depth (the fusion's default
+#: cut-off, fixed so that fusion settings under test do not change the reference).
+REFERENCE_DEPTH_MAX_M = FusionConfig().depth_max_m
 
 
 def _gt_frames(seq, names: list[str], size: tuple[int, int], K: np.ndarray) -> list[FusionFrame]:
@@ -172,7 +176,7 @@ def eval_fusion(folder: Path, *, stride: int = 1, limit: int | None = None, dept
     w0 = int(round(2 * cx)) or size[0]
     K = scale_intrinsics(K_full, size[0] / w0)
     gt = _gt_frames(seq, seq.names, tuple(size), K)
-    raw, raw_labels = _backproject(gt, fusion.depth_max_m)
+    raw, raw_labels = _backproject(gt, REFERENCE_DEPTH_MAX_M)
     visible, visible_labels = _thin(raw, raw_labels, 0.02)
 
     voxel = voxel_size(float(np.nanmedian(np.concatenate([f.depth.ravel() for f in gt]))), fusion)

@@ -16,7 +16,7 @@ from reconstruction.align import (
     transform_cameras,
     transform_points,
 )
-from reconstruction.sfm import SfmConfig, SparseModel, reregister, run_sfm
+from reconstruction.sfm import SfmConfig, SfmError, SparseModel, reregister, run_sfm
 
 
 @dataclass
@@ -46,13 +46,17 @@ def pose_drive(image_dir: Path, names: list[str], work_dir: Path, sfm: SfmConfig
     if wrong:  # register them again against the rest of the drive; keep that when it poses more right
         if progress:
             progress("registering again", 0, len(wrong))
-        again = reregister(image_dir, work_dir, sfm, model, sorted(wrong))
-        still = _wrong_registrations(again, timestamps, alignment)
-        if len(again.cam_from_world) - len(still) >= len(model.cam_from_world) - len(wrong):
-            for i, why in wrong.items():
-                if i not in again.cam_from_world:
-                    again.unregistered[i] = f"its pose was off the drive's path ({why}) and it did not register again"
-            model, wrong = again, still
+        try:
+            again = reregister(image_dir, work_dir, sfm, model, sorted(wrong))
+        except SfmError:  # the rest of the drive alone poses too little: keep the first model
+            again = None
+        if again is not None:
+            still = _wrong_registrations(again, timestamps, alignment)
+            if len(again.cam_from_world) - len(still) >= len(model.cam_from_world) - len(wrong):
+                for i, why in wrong.items():
+                    if i not in again.cam_from_world:
+                        again.unregistered[i] = f"its pose was off the drive's path ({why}); it did not register again"
+                model, wrong = again, still
     for i, why in wrong.items():  # a wrong registration is worse than none: its depth would land elsewhere
         del model.cam_from_world[i]
         model.unregistered[i] = f"its pose is off the drive's path ({why})"

@@ -235,6 +235,8 @@ def reregister(image_dir: Path, work_dir: Path, cfg: SfmConfig, model: SparseMod
 
     Returns:
         The new model (also written to ``work_dir/model``); its timings add ``reregister_s``.
+    Raises:
+        SfmError: when the rest poses too little of the drive.
     """
     rec = pycolmap.Reconstruction(work_dir / "model")
     drop = {model.names[i] for i in frames}
@@ -255,6 +257,8 @@ def reregister(image_dir: Path, work_dir: Path, cfg: SfmConfig, model: SparseMod
     result = _to_sparse_model(db_path, image_dir, model.names, {0: best}, work_dir / "model")
     result.timings = {**model.timings, "reregister_s": time.perf_counter() - t0}
     result.pairs, result.other_models = model.pairs, model.other_models
+    for i in result.unregistered.keys() & model.unregistered.keys():  # the first diagnosis knew the other models
+        result.unregistered[i] = model.unregistered[i]
     return result
 
 
