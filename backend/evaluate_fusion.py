@@ -49,7 +49,7 @@ from reconstruction.fusion import (
     integrate,
     voxel_size,
 )
-from reconstruction.pose_metrics import camera_alignment
+from reconstruction.pose_metrics import camera_alignment, rotation_angle_deg
 
 SITE, VERSION = "eval", "sequence"
 #: The ground-truth visible surface: what some frame sees within this depth (the fusion's default
@@ -181,21 +181,21 @@ def eval_fusion(folder: Path, *, stride: int = 1, limit: int | None = None, dept
 
     voxel = voxel_size(float(np.nanmedian(np.concatenate([f.depth.ravel() for f in gt]))), fusion)
     reference = integrate(gt, voxel, fusion)  # the ground-truth depth through our fusion
-    meshes = None
     if seq.drive and all("mesh" in o for o in seq.drive.get("objects", [])):
         meshes = [o3d.io.read_triangle_mesh(str(seq.folder / o["mesh"])) for o in seq.drive["objects"]]
-        acc = _distances(vertices, meshes=meshes)
-        check = _distances(reference.vertices, meshes=meshes)
+        surface = {"meshes": meshes}  # what _distances measures against
+        check = _distances(reference.vertices, **surface)
         reference_kind = "ground-truth meshes"
     else:
-        acc = _distances(vertices, reference.vertices, reference.faces)
+        surface = {"vertices": reference.vertices, "faces": reference.faces}
         check, _ = cKDTree(_thin(raw, None, voxel / 2)[0]).query(reference.vertices, distance_upper_bound=1.0)
         reference_kind = "ground-truth depth fused by our TSDF"
+    acc = _distances(vertices, **surface)
     comp = _distances(visible, vertices, ours.faces)
     icp = _icp_sim3(vertices, reference.vertices)
+    icp_scale = float(np.cbrt(np.linalg.det(icp[:3, :3])))
     refined = vertices @ icp[:3, :3].T + icp[:3, 3]
-    acc_icp = (_distances(refined, meshes=meshes) if meshes is not None
-               else _distances(refined, reference.vertices, reference.faces))
+    acc_icp = _distances(refined, **surface)
     comp_icp = _distances(visible, refined, ours.faces)
 
     label_accuracy = completeness_by_label = None
@@ -216,8 +216,7 @@ def eval_fusion(folder: Path, *, stride: int = 1, limit: int | None = None, dept
         "accuracy_median_m": float(np.median(acc)), "accuracy_p90_m": float(np.percentile(acc, 90)),
         "completeness_5cm": float(np.mean(comp < 0.05)), "completeness_2cm": float(np.mean(comp < 0.02)),
         "accuracy_icp_median_m": float(np.median(acc_icp)), "completeness_icp_5cm": float(np.mean(comp_icp < 0.05)),
-        "icp_scale": float(np.cbrt(np.linalg.det(icp[:3, :3]))),
-        "icp_rotation_deg": float(np.degrees(np.arccos(np.clip((np.trace(icp[:3, :3]) / np.cbrt(np.linalg.det(icp[:3, :3])) - 1) / 2, -1, 1)))),
+        "icp_scale": icp_scale, "icp_rotation_deg": float(rotation_angle_deg(icp[:3, :3] / icp_scale)),
         "completeness_5cm_by_label": completeness_by_label,
         "fusion_check_median_m": float(np.median(check[np.isfinite(check)])), "reference": reference_kind,
         "label_accuracy": label_accuracy, "sim3_scale": float(s), "voxel_m": summary["voxel_m"],

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from reconstruction.align import camera_centers
+
 
 def umeyama(source: np.ndarray, target: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
     """Similarity (s, R, t) minimising sum |s R source_i + t - target_i|^2 (Umeyama 1991).
@@ -38,11 +40,10 @@ def camera_alignment(cam_from_world: np.ndarray, gt_world_from_cam: np.ndarray, 
     Returns:
         (s, R, t) with gt ~ s R est + t.
     """
-    R_est = cam_from_world[:, :, :3]
-    c_est = -np.einsum("nji,nj->ni", R_est, cam_from_world[:, :, 3])
+    c_est = camera_centers(cam_from_world)
     c_gt = gt_world_from_cam[:, :3, 3]
     s, _, _ = umeyama(c_est, c_gt)
-    axes_est = R_est  # row k of cam_from_world's rotation: camera axis k in world coordinates
+    axes_est = cam_from_world[:, :, :3]  # row k of cam_from_world's rotation: camera axis k in world coordinates
     axes_gt = np.transpose(gt_world_from_cam[:, :3, :3], (0, 2, 1))
     src = np.concatenate([c_est] + [c_est + reach / s * axes_est[:, k] for k in range(3)])
     dst = np.concatenate([c_gt] + [c_gt + reach * axes_gt[:, k] for k in range(3)])
