@@ -31,6 +31,11 @@ class PosedDrive:
     points: np.ndarray  #: (M, 3) world frame
 
 
+#: At most this many rounds of registering wrongly posed frames again (each must pose more
+#: frames on the path than the one before).
+REREGISTER_ROUNDS = 3
+
+
 def pose_drive(image_dir: Path, names: list[str], work_dir: Path, sfm: SfmConfig, alignment: AlignConfig,
                timestamps: list[float | None] | None = None,
                progress: Callable[[str, int, int], None] | None = None) -> PosedDrive:
@@ -43,20 +48,23 @@ def pose_drive(image_dir: Path, names: list[str], work_dir: Path, sfm: SfmConfig
     """
     model = run_sfm(image_dir, names, work_dir, sfm, progress)
     wrong = _wrong_registrations(model, timestamps, alignment)
-    if wrong:  # register them again against the rest of the drive; keep that when it poses more right
+    for _ in range(REREGISTER_ROUNDS):
+        if not wrong:
+            break
+        # Register them again against the rest of the drive; keep that when it poses more right.
         if progress:
             progress("registering again", 0, len(wrong))
         try:
             again = reregister(image_dir, work_dir, sfm, model, sorted(wrong))
-        except SfmError:  # the rest of the drive alone poses too little: keep the first model
-            again = None
-        if again is not None:
-            still = _wrong_registrations(again, timestamps, alignment)
-            if len(again.cam_from_world) - len(still) >= len(model.cam_from_world) - len(wrong):
-                for i, why in wrong.items():
-                    if i not in again.cam_from_world:
-                        again.unregistered[i] = f"its pose was off the drive's path ({why}); it did not register again"
-                model, wrong = again, still
+        except SfmError:  # the rest of the drive alone poses too little: keep the model
+            break
+        still = _wrong_registrations(again, timestamps, alignment)
+        if len(again.cam_from_world) - len(still) <= len(model.cam_from_world) - len(wrong):
+            break
+        for i, why in wrong.items():
+            if i not in again.cam_from_world:
+                again.unregistered[i] = f"its pose was off the drive's path ({why}); it did not register again"
+        model, wrong = again, still
     for i, why in wrong.items():  # a wrong registration is worse than none: its depth would land elsewhere
         del model.cam_from_world[i]
         model.unregistered[i] = f"its pose is off the drive's path ({why})"

@@ -248,8 +248,7 @@ def reregister(image_dir: Path, work_dir: Path, cfg: SfmConfig, model: SparseMod
         shutil.rmtree(d, ignore_errors=True)
         d.mkdir()
     rec.write(start)
-    opts = _incremental_options(cfg)
-    opts.multiple_models = False
+    opts = _relaxed_options(cfg)
     db_path = work_dir / "database.db"
     t0 = time.perf_counter()
     models = pycolmap.incremental_mapping(db_path, image_dir, out, opts, input_path=start) or {0: rec}
@@ -293,6 +292,16 @@ def _incremental_options(cfg: SfmConfig) -> pycolmap.IncrementalPipelineOptions:
     return opts
 
 
+def _relaxed_options(cfg: SfmConfig) -> pycolmap.IncrementalPipelineOptions:
+    """The mapper's options for continuing one model with frames its strict test left out:
+    poses accepted with 15 inliers at a 15 % ratio (COLMAP: 30 and 25 %)."""
+    opts = _incremental_options(cfg)
+    opts.multiple_models = False
+    opts.mapper.abs_pose_min_num_inliers = 15
+    opts.mapper.abs_pose_min_inlier_ratio = 0.15
+    return opts
+
+
 def _complete(db_path: Path, image_dir: Path, work_dir: Path, models: dict[int, pycolmap.Reconstruction],
               n_frames: int, cfg: SfmConfig) -> dict[int, pycolmap.Reconstruction]:
     """Register what the mapper left out into its largest model, with relaxed pose thresholds.
@@ -307,10 +316,7 @@ def _complete(db_path: Path, image_dir: Path, work_dir: Path, models: dict[int, 
     best_key = max(models, key=lambda k: models[k].num_reg_images())
     if models[best_key].num_reg_images() == n_frames:
         return models
-    opts = _incremental_options(cfg)
-    opts.multiple_models = False
-    opts.mapper.abs_pose_min_num_inliers = 15
-    opts.mapper.abs_pose_min_inlier_ratio = 0.15
+    opts = _relaxed_options(cfg)
     out = work_dir / "sparse-completed"
     shutil.rmtree(out, ignore_errors=True)
     out.mkdir()
