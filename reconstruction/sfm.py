@@ -231,7 +231,10 @@ def reregister(image_dir: Path, work_dir: Path, cfg: SfmConfig, model: SparseMod
     pair of frames with little parallax at one end, and the first frames keep a pose off the
     drive even after bundle adjustment. Without them (and their points) the rest of the drive
     is right, and registered again against it they fit (the 14-frame test drive: 4 frames
-    1.7 m up, all back on the path). Frames it cannot register again stay unregistered.
+    1.7 m up, all back on the path). They are the hard frames (a turn), so the relaxed pose
+    thresholds of :func:`_relaxed_options` apply (with COLMAP's own, a 320x240 drive with its
+    second half 0.41 m up got 1 of 25 frames back). Frames it cannot register again stay
+    unregistered. ``work_dir/model`` becomes the result.
 
     Returns:
         The new model (also written to ``work_dir/model``); its timings add ``reregister_s``.
