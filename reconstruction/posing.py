@@ -31,9 +31,9 @@ class PosedDrive:
     points: np.ndarray  #: (M, 3) world frame
 
 
-#: At most this many rounds of registering wrongly posed frames again (each must pose more
-#: frames on the path than the one before).
-REREGISTER_ROUNDS = 3
+#: At most this many rounds of registering wrongly posed frames again (about 0.2 s each on the
+#: demo drive); a round is kept when it poses more frames on the path than the model before.
+REREGISTER_ROUNDS = 4
 
 
 def pose_drive(image_dir: Path, names: list[str], work_dir: Path, sfm: SfmConfig, alignment: AlignConfig,
@@ -59,12 +59,12 @@ def pose_drive(image_dir: Path, names: list[str], work_dir: Path, sfm: SfmConfig
         except SfmError:  # the rest of the drive alone poses too little: keep the model
             break
         still = _wrong_registrations(again, timestamps, alignment)
-        if len(again.cam_from_world) - len(still) <= len(model.cam_from_world) - len(wrong):
-            break
-        for i, why in wrong.items():
-            if i not in again.cam_from_world:
-                again.unregistered[i] = f"its pose was off the drive's path ({why}); it did not register again"
-        model, wrong = again, still
+        if len(again.cam_from_world) - len(still) > len(model.cam_from_world) - len(wrong):
+            for i, why in wrong.items():
+                if i not in again.cam_from_world:
+                    again.unregistered[i] = f"its pose was off the drive's path ({why}); it did not register again"
+            model, wrong = again, still
+        # else: registration at a turn is a matter of RANSAC's luck: another round may succeed
     for i, why in wrong.items():  # a wrong registration is worse than none: its depth would land elsewhere
         del model.cam_from_world[i]
         model.unregistered[i] = f"its pose is off the drive's path ({why})"

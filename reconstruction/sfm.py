@@ -88,6 +88,7 @@ class SparseModel:
     other_models: list[dict] = field(default_factory=list)  #: smaller models: frames, points
     timings: dict[str, float] = field(default_factory=dict)
     pairs: dict[str, int] = field(default_factory=dict)  #: pairs matched by kind
+    folder: Path | None = None  #: where it is stored in COLMAP's format (what :func:`reregister` reads)
 
 
 def configure_logging(log_prefix: Path | None) -> None:
@@ -218,14 +219,14 @@ def run_sfm(image_dir: Path, names: list[str], work_dir: Path, cfg: SfmConfig = 
     models = _complete(db_path, image_dir, work_dir, models, len(names), cfg)
     timings["map_s"] = time.perf_counter() - t2
     model = _to_sparse_model(db_path, image_dir, names, models, work_dir / "model")
-    model.timings, model.pairs = timings, pairs
+    model.timings, model.pairs, model.folder = timings, pairs, work_dir / "model"
     return model
 
 
 def reregister(image_dir: Path, work_dir: Path, cfg: SfmConfig, model: SparseModel, frames: list[int]
                ) -> SparseModel:
-    """Take ``frames`` (frame indices) out of ``model``, the last :func:`run_sfm` result of
-    ``work_dir``, and register them again against the rest of it.
+    """Take ``frames`` (frame indices) out of ``model`` (a :func:`run_sfm` or :func:`reregister`
+    result of ``work_dir``), and register them again against the rest of it.
 
     For frames the mapper posed wrongly: on a short, straight drive it sometimes starts from a
     pair of frames with little parallax at one end, and the first frames keep a pose off the
@@ -234,14 +235,17 @@ def reregister(image_dir: Path, work_dir: Path, cfg: SfmConfig, model: SparseMod
     1.7 m up, all back on the path). They are the hard frames (a turn), so the relaxed pose
     thresholds of :func:`_relaxed_options` apply (with COLMAP's own, a 320x240 drive with its
     second half 0.41 m up got 1 of 25 frames back). Frames it cannot register again stay
-    unregistered. ``work_dir/model`` becomes the result.
+    unregistered.
 
     Returns:
-        The new model (also written to ``work_dir/model``); its timings add ``reregister_s``.
+        The new model (written to ``work_dir/model-again-{a,b}``, never over ``model``'s own
+        folder, so the caller may try again from ``model``); its timings add ``reregister_s``.
     Raises:
         SfmError: when the rest poses too little of the drive.
     """
-    rec = pycolmap.Reconstruction(work_dir / "model")
+    if model.folder is None:
+        raise ValueError("reregister needs a model stored by run_sfm or reregister")
+    rec = pycolmap.Reconstruction(model.folder)
     drop = {model.names[i] for i in frames}
     for im in list(rec.images.values()):
         if im.name in drop and im.has_pose:
@@ -256,9 +260,11 @@ def reregister(image_dir: Path, work_dir: Path, cfg: SfmConfig, model: SparseMod
     t0 = time.perf_counter()
     models = pycolmap.incremental_mapping(db_path, image_dir, out, opts, input_path=start) or {0: rec}
     best = max(models.values(), key=lambda m: m.num_reg_images())
-    result = _to_sparse_model(db_path, image_dir, model.names, {0: best}, work_dir / "model")
-    result.timings = {**model.timings, "reregister_s": time.perf_counter() - t0}
-    result.pairs, result.other_models = model.pairs, model.other_models
+    folder = work_dir / ("model-again-b" if model.folder.name == "model-again-a" else "model-again-a")
+    result = _to_sparse_model(db_path, image_dir, model.names, {0: best}, folder)
+    spent = model.timings.get("reregister_s", 0.0) + time.perf_counter() - t0  # all rounds
+    result.timings = {**model.timings, "reregister_s": spent}
+    result.pairs, result.other_models, result.folder = model.pairs, model.other_models, folder
     for i in result.unregistered.keys() & model.unregistered.keys():  # the first diagnosis knew the other models
         result.unregistered[i] = model.unregistered[i]
     return result
