@@ -11,10 +11,11 @@ from reconstruction.align import AlignConfig, camera_centers
 from reconstruction.sfm import SfmConfig, SparseModel, run_sfm
 
 
-def test_frames_posed_off_the_path_are_registered_again(small_drive, tmp_path, monkeypatch):
-    # SfM sometimes starts such a drive from two of its first frames and leaves frames 0-3
-    # 1.7 m up for good; stand that in by lifting frames 0-2 of a right model by 1.7 m
-    # (in SfM units: the drive's step is 0.295 m).
+def _lifted_drive(small_drive, tmp_path, monkeypatch) -> tuple:
+    """A 14-frame straight drive whose SfM leaves frames 0-2 1.7 m up (``posing.run_sfm``
+    patched): SfM sometimes starts such a drive from two of its first frames and leaves frames
+    0-3 1.7 m up for good; this stands that in, in SfM units (the drive's step is 0.295 m).
+    Returns the image folder, the names and the SfM settings."""
     src = tmp_path / "drive"
     src.mkdir()
     names = [f"frame-{i:06d}.color.png" for i in range(14)]
@@ -34,6 +35,11 @@ def test_frames_posed_off_the_path_are_registered_again(small_drive, tmp_path, m
         return model
 
     monkeypatch.setattr(posing, "run_sfm", lifted)
+    return src, names, cfg
+
+
+def test_frames_posed_off_the_path_are_registered_again(small_drive, tmp_path, monkeypatch):
+    src, names, cfg = _lifted_drive(small_drive, tmp_path, monkeypatch)
     steps: list[str] = []
     posed = posing.pose_drive(src, names, tmp_path / "sfm", cfg, AlignConfig(),
                               progress=lambda step, done, total: steps.append(step))
@@ -45,3 +51,22 @@ def test_frames_posed_off_the_path_are_registered_again(small_drive, tmp_path, m
     steps_m = np.linalg.norm(np.diff(centres, axis=0), axis=1)
     assert np.abs(steps_m - np.linalg.norm(np.diff(truth, axis=0), axis=1)).max() < 0.03
     assert "reregister_s" in posed.model.timings and "extract_s" in posed.model.timings
+
+
+def test_a_failed_second_registration_is_tried_again(small_drive, tmp_path, monkeypatch):
+    # At a turn, registering frames again is RANSAC's luck: a round that poses no more frames
+    # on the path must not end the tries. The first round here "fails" (gives the model back).
+    src, names, cfg = _lifted_drive(small_drive, tmp_path, monkeypatch)
+    real = posing.reregister
+    calls: list[list[int]] = []
+
+    def flaky(image_dir, work_dir, sfm, model, frames):
+        calls.append(frames)
+        return model if len(calls) == 1 else real(image_dir, work_dir, sfm, model, frames)
+
+    monkeypatch.setattr(posing, "reregister", flaky)
+    posed = posing.pose_drive(src, names, tmp_path / "sfm", cfg, AlignConfig())
+    # The same frames twice (0-2, and 3 in the runs where SfM itself lifted it too).
+    assert len(calls) == 2 and calls[0] == calls[1] and {0, 1, 2} <= set(calls[0])
+    assert posed.registered == list(range(14)) and not posed.model.unregistered
+    assert np.abs(camera_centers(posed.cam_from_world)[:, 2] - 0.3).max() < 0.03
