@@ -174,3 +174,18 @@ def test_matte_mesh_is_a_non_metallic_double_sided_glb_with_linear_vertex_colour
     start = 20 + n + 8 + view.get("byteOffset", 0) + colour.get("byteOffset", 0)
     values = np.frombuffer(glb[start:start + 12], np.uint8).reshape(3, 4)
     assert values[:, :3].tolist() == [[255, 0, 0], [55, 55, 55], [0, 0, 0]]  # sRGB 128 is linear 0.216
+
+
+def test_eval_fusion_measures_a_short_drive(small_drive, tmp_path, capsys):
+    # `mapreview eval fusion` end to end (our poses, depth and labels against the drive's
+    # ground truth) on the first 10 frames of the 320x240 drive: the keys DESIGN.md lists, and
+    # figures near those of the full drive (RESULTS.md: 1.7 cm, 87 %, floor 99 %).
+    out = tmp_path / "fusion.json"
+    assert main(["eval", "fusion", str(small_drive / "v1"), "--limit", "10", "--json", str(out)]) == 0
+    r = json.loads(out.read_text())
+    assert {"frames", "accuracy_median_m", "completeness_5cm", "label_accuracy"} <= set(r)
+    assert r["frames"] == 10 and r["registered"] >= 9
+    assert r["accuracy_median_m"] < 0.03 and r["completeness_5cm"] > 0.75
+    assert r["fusion_check_median_m"] < 0.005  # the ground truth through our TSDF reproduces the meshes
+    assert r["label_accuracy"]["floor"] > 0.95
+    assert "accuracy" in capsys.readouterr().out
