@@ -116,6 +116,9 @@ def run(ctx: StageContext) -> dict:
         ctx.note(f"the mapper also built a separate model of {m['frames']} frames; kept the largest")
     for i, reason in model.unregistered.items():
         ctx.note(f"frame {i} ({names[i]}) not registered: {reason}")
+    if posed.registered_again:
+        ctx.note(f"{len(posed.registered_again)} frame(s) first posed off the drive's path were registered again: "
+                 f"{_ranges(posed.registered_again)}")
     if alignment.scale_uncertainty is not None and alignment.scale_uncertainty > 0.01:
         ctx.note(f"the metric scale is uncertain ({alignment.scale_uncertainty:.1%} from {alignment.scale_source}): "
                  f"the camera heights above the floor found vary; a denser drive (higher --fps) helps")
@@ -160,9 +163,21 @@ def run(ctx: StageContext) -> dict:
                "other_models": model.other_models, "scale": alignment.scale, "scale_source": alignment.scale_source,
                "scale_uncertainty": alignment.scale_uncertainty, "up_source": alignment.up_source,
                "up_agreement_deg": alignment.up_agreement_deg, "pairs": model.pairs,
+               "registered_again": posed.registered_again,
                "timings": model.timings | {"total_s": seconds}, "seconds_per_frame": seconds / len(names)}
     ctx.commit(write, summary)
     return summary
+
+
+def _ranges(frames: list[int]) -> str:
+    """Sorted frame indices as runs: [0, 1, 2, 3, 7, 9, 10] -> "0-3, 7, 9-10"."""
+    runs: list[list[int]] = []
+    for i in frames:
+        if runs and i == runs[-1][1] + 1:
+            runs[-1][1] = i
+        else:
+            runs.append([i, i])
+    return ", ".join(str(a) if a == b else f"{a}-{b}" for a, b in runs)
 
 
 POSE = Stage("pose", PoseConfig, run, is_done)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +29,8 @@ class PosedDrive:
     registered: list[int]  #: frame indices with a pose, in drive order
     cam_from_world: np.ndarray  #: (len(registered), 3, 4) world frame
     points: np.ndarray  #: (M, 3) world frame
+    #: Frames SfM first posed off the path that a second registration posed on it.
+    registered_again: list[int] = field(default_factory=list)
 
 
 #: At most this many rounds of registering wrongly posed frames again (about 0.2 s each on the
@@ -48,6 +50,7 @@ def pose_drive(image_dir: Path, names: list[str], work_dir: Path, sfm: SfmConfig
     """
     model = run_sfm(image_dir, names, work_dir, sfm, progress)
     wrong = _wrong_registrations(model, timestamps, alignment)
+    flagged = set(wrong)  # every frame found off the path in a model kept
     for _ in range(REREGISTER_ROUNDS):
         if not wrong:
             break
@@ -64,13 +67,15 @@ def pose_drive(image_dir: Path, names: list[str], work_dir: Path, sfm: SfmConfig
                 if i not in again.cam_from_world:
                     again.unregistered[i] = f"its pose was off the drive's path ({why}); it did not register again"
             model, wrong = again, still
+            flagged |= set(still)
         # else: registration at a turn is a matter of RANSAC's luck: another round may succeed
     for i, why in wrong.items():  # a wrong registration is worse than none: its depth would land elsewhere
         del model.cam_from_world[i]
         model.unregistered[i] = f"its pose is off the drive's path ({why})"
     order = sorted(model.cam_from_world)
     a, cams = _aligned(model, order, timestamps, alignment)
-    return PosedDrive(model, a, order, cams, transform_points(model.points, a.world_from_sfm))
+    return PosedDrive(model, a, order, cams, transform_points(model.points, a.world_from_sfm),
+                      sorted(flagged & set(order)))
 
 
 def _aligned(model: SparseModel, order: list[int], timestamps: list[float | None] | None, alignment: AlignConfig

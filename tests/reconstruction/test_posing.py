@@ -45,6 +45,7 @@ def test_frames_posed_off_the_path_are_registered_again(small_drive, tmp_path, m
                               progress=lambda step, done, total: steps.append(step))
     assert "registering again" in steps
     assert posed.registered == list(range(14)) and not posed.model.unregistered
+    assert {0, 1, 2} <= set(posed.registered_again)
     centres = camera_centers(posed.cam_from_world)
     truth = np.array([np.loadtxt(small_drive / "v1" / f"frame-{i:06d}.pose.txt")[:3, 3] for i in range(14)])
     assert np.abs(centres[:, 2] - 0.3).max() < 0.03  # back at the robot's camera height
