@@ -226,6 +226,12 @@ class StructureConfig:
     ceiling_min_z_m: float = 1.5  #: ... and lies above this
     ceiling_band_m: float = 0.15  #: surface this near below its cell's ceiling is not a wall's
     obstacle_max_z_m: float = 2.0  #: what stands on the floor below this is an obstacle
+    #: A vertical plane whose surface runs this far without a gap (``wall_plane_gap_m``) is a
+    #: wall whatever height it was seen to (None: no plane rule); objects are shorter.
+    wall_plane_min_length_m: float | None = 1.5
+    wall_plane_gap_m: float = 0.15
+    wall_plane_tol_m: float = 0.03  #: distance of a wall plane's points from it
+    wall_plane_min_top_m: float = 1.2  #: ... and the stretch rises at least this high (boxes do not)
     rule_confidence: float = 0.6  #: confidence of a label given by these rules alone
 
 
@@ -273,6 +279,8 @@ def refine_labels(positions: np.ndarray, normals: np.ndarray, fused: LabelFusion
     top = np.full(cells, -np.inf)
     np.maximum.at(top, col[below], z[below])
     wall = side & (top[col] >= cfg.wall_min_top_m)
+    if cfg.wall_plane_min_length_m is not None:
+        wall |= long_vertical_planes(positions, normals, cfg)
     perceived_obstacle = labels == Label.OBSTACLE
     perceived_floor = (labels == Label.FLOOR) & (np.abs(z) <= cfg.floor_vote_band_m)  # noisy far floor
     labels[:] = Label.OTHER
@@ -284,6 +292,54 @@ def refine_labels(positions: np.ndarray, normals: np.ndarray, fused: LabelFusion
     share = _vote_share(fused, labels)
     confidence = np.where(by_rule, np.maximum(share, cfg.rule_confidence), share).astype(np.float32)
     return LabelFusion(labels, confidence, fused.frame_ptr, fused.frame_idx, fused.votes)
+
+
+def long_vertical_planes(positions: np.ndarray, normals: np.ndarray, cfg: StructureConfig = StructureConfig(),
+                         max_planes: int = 24, sample: int = 80000, seed: int = 0) -> np.ndarray:
+    """(N,) bool: points of the (N, 3) surface (normals (N, 3); world frame, metres, floor at
+    z = 0) on long vertical planes: sideways-facing points above the floor band, below the
+    ceiling, within ``wall_plane_tol_m`` of a vertical plane and facing along its normal, in a
+    stretch of it at least ``wall_plane_min_length_m`` long with no horizontal gap over
+    ``wall_plane_gap_m``. Planes are found one after the other by RANSAC (open3d) on a sample."""
+    import open3d as o3d
+
+    z = positions[:, 2]
+    ceiling = (normals[:, 2] <= cfg.ceiling_normal_z) & (z >= cfg.ceiling_min_z_m)
+    side = (np.abs(normals[:, 2]) < cfg.wall_normal_z) & (z > cfg.floor_band_m) & ~ceiling
+    cand = np.flatnonzero(side & np.isfinite(positions).all(axis=1))
+    out = np.zeros(len(positions), bool)
+    if len(cand) < 100:
+        return out
+    rng = np.random.default_rng(seed)
+    o3d.utility.random.seed(seed)
+    pool = rng.choice(cand, min(sample, len(cand)), replace=False)
+    min_inliers = max(50, int(0.005 * len(pool)))
+    for _ in range(max_planes):
+        if len(pool) < min_inliers:
+            break
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(positions[pool]))
+        plane, inliers = pcd.segment_plane(cfg.wall_plane_tol_m, 3, 200)
+        if len(inliers) < min_inliers:
+            break
+        n = np.asarray(plane[:3]) / np.linalg.norm(plane[:3])
+        d = plane[3] / np.linalg.norm(plane[:3])
+        pool = np.delete(pool, inliers)
+        if abs(n[2]) > 0.2:  # not vertical
+            continue
+        along = np.array([-n[1], n[0], 0.0]) / np.hypot(n[0], n[1])
+        # Every candidate on this plane and facing along it, then its long gapless stretches.
+        on = cand[(np.abs(positions[cand] @ n + d) <= cfg.wall_plane_tol_m) & (np.abs(normals[cand] @ n) > 0.8)]
+        if not len(on):
+            continue
+        t = positions[on] @ along
+        order = np.argsort(t)
+        ts = t[order]
+        breaks = np.flatnonzero(np.diff(ts) > cfg.wall_plane_gap_m)
+        for a, b in zip(np.r_[0, breaks + 1], np.r_[breaks, len(ts) - 1]):
+            run = on[order[a:b + 1]]
+            if ts[b] - ts[a] >= cfg.wall_plane_min_length_m and z[run].max() >= cfg.wall_plane_min_top_m:
+                out[run] = True
+    return out
 
 
 def _vote_share(fused: LabelFusion, labels: np.ndarray) -> np.ndarray:

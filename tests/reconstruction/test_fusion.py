@@ -13,6 +13,7 @@ from reconstruction.fusion import (
     FusionConfig,
     FusionFrame,
     LabelFusion,
+    StructureConfig,
     fuse_labels,
     integrate,
     refine_labels,
@@ -143,3 +144,23 @@ def test_a_desk_under_a_noisy_ceiling_is_no_wall():
     assert np.all(floor == Label.FLOOR) and np.mean(wall == Label.WALL) > 0.98
     assert np.all(desk == Label.OBSTACLE)  # the ceiling's sideways patches above it reach 2.8 m
     assert not np.any(ceil[::3][(ceiling[::3, 1] < 2.8)] == Label.WALL)
+
+
+def test_a_long_wall_seen_only_low_is_a_wall_and_boxes_stay_obstacles():
+    # A 0.3 m camera sees a corridor wall 2 m away only to about 1.3 m, never to the 2 m of the
+    # height rule: it is a wall for being a long vertical plane. A box's 0.6 m front and a long
+    # but low cabinet front (2 m, 0.45 m high) are not.
+    parts = [_grid((0, 4), (0, 2), (0, 0), (0, 0, 1)), _grid((0, 4), (2, 2), (0.04, 1.3), (0, -1, 0)),
+             _grid((1.0, 1.6), (1, 1), (0.04, 0.6), (0, -1, 0)), _grid((2.0, 4.0), (0.5, 0.5), (0.04, 0.45), (0, -1, 0))]
+    pos = np.vstack([p for p, _ in parts])
+    nrm = np.vstack([n for _, n in parts])
+    n = len(pos)
+    nothing = LabelFusion(np.full(n, Label.OTHER, np.uint8), np.zeros(n, np.float32), np.zeros(n + 1, np.int64),
+                          np.zeros(0, np.int32), np.zeros((n, len(MAP_LABELS)), np.float32))
+    start = np.cumsum([0] + [len(p) for p, _ in parts])
+    labels = refine_labels(pos, nrm, nothing).labels
+    floor, wall, box, cabinet = (labels[a:b] for a, b in itertools.pairwise(start))
+    assert np.all(floor == Label.FLOOR) and np.mean(wall == Label.WALL) > 0.98
+    assert np.all(box == Label.OBSTACLE) and np.all(cabinet == Label.OBSTACLE)
+    without = refine_labels(pos, nrm, nothing, StructureConfig(wall_plane_min_length_m=None)).labels
+    assert np.mean(without[start[1]:start[2]] == Label.WALL) < 0.02  # the height rule alone: "obstacle"
