@@ -243,7 +243,8 @@ def refine_labels(positions: np.ndarray, normals: np.ndarray, fused: LabelFusion
     and a frame sees most objects only off its path. The aligned map knows more: the floor is
     z = 0 (what lies within ``floor_band_m`` above and ``floor_below_m`` below it, or is voted
     floor below ``floor_vote_band_m``); walls face sideways where the surface above the same
-    floor cell reaches wall height (not counting what lies near that cell's ceiling); the
+    floor cell reaches wall height (not counting what lies near that cell's ceiling), or lie on
+    a long vertical plane (:func:`long_vertical_planes`: a low camera rarely sees a wall's top); the
     ceiling faces down from above; anything else standing below ``obstacle_max_z_m`` is an
     obstacle (a picture on a wall is part of the wall). Walls take precedence, then the floor,
     the ceiling, perception's obstacle votes, and what stands on the floor. Confidence: the final
@@ -280,7 +281,7 @@ def refine_labels(positions: np.ndarray, normals: np.ndarray, fused: LabelFusion
     np.maximum.at(top, col[below], z[below])
     wall = side & (top[col] >= cfg.wall_min_top_m)
     if cfg.wall_plane_min_length_m is not None:
-        wall |= long_vertical_planes(positions, normals, cfg)
+        wall |= long_vertical_planes(positions, normals, side, cfg)
     perceived_obstacle = labels == Label.OBSTACLE
     perceived_floor = (labels == Label.FLOOR) & (np.abs(z) <= cfg.floor_vote_band_m)  # noisy far floor
     labels[:] = Label.OTHER
@@ -294,19 +295,20 @@ def refine_labels(positions: np.ndarray, normals: np.ndarray, fused: LabelFusion
     return LabelFusion(labels, confidence, fused.frame_ptr, fused.frame_idx, fused.votes)
 
 
-def long_vertical_planes(positions: np.ndarray, normals: np.ndarray, cfg: StructureConfig = StructureConfig(),
-                         max_planes: int = 24, sample: int = 80000, seed: int = 0) -> np.ndarray:
-    """(N,) bool: points of the (N, 3) surface (normals (N, 3); world frame, metres, floor at
-    z = 0) on long vertical planes: sideways-facing points above the floor band, below the
-    ceiling, within ``wall_plane_tol_m`` of a vertical plane and facing along its normal, in a
-    stretch of it at least ``wall_plane_min_length_m`` long with no horizontal gap over
-    ``wall_plane_gap_m``. Planes are found one after the other by RANSAC (open3d) on a sample."""
+def long_vertical_planes(positions: np.ndarray, normals: np.ndarray, candidates: np.ndarray,
+                         cfg: StructureConfig = StructureConfig(), max_planes: int = 24, sample: int = 80000,
+                         seed: int = 0) -> np.ndarray:
+    """(N,) bool: the ``candidates`` (N,) bool among the points of the (N, 3) surface (normals
+    (N, 3); world frame, metres, floor at z = 0) that lie on long vertical planes: within
+    ``wall_plane_tol_m`` of a vertical plane and facing along its normal, in a stretch of it at
+    least ``wall_plane_min_length_m`` long with no horizontal gap over ``wall_plane_gap_m``
+    that rises to ``wall_plane_min_top_m``. Planes are found one after the other by open3d's
+    RANSAC on a sample of the candidates (open3d's random generator is seeded with ``seed``:
+    the same surface gives the same planes)."""
     import open3d as o3d
 
     z = positions[:, 2]
-    ceiling = (normals[:, 2] <= cfg.ceiling_normal_z) & (z >= cfg.ceiling_min_z_m)
-    side = (np.abs(normals[:, 2]) < cfg.wall_normal_z) & (z > cfg.floor_band_m) & ~ceiling
-    cand = np.flatnonzero(side & np.isfinite(positions).all(axis=1))
+    cand = np.flatnonzero(candidates & np.isfinite(positions).all(axis=1))
     out = np.zeros(len(positions), bool)
     if len(cand) < 100:
         return out
