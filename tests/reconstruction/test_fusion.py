@@ -125,6 +125,19 @@ def _grid(x: tuple[float, float], y: tuple[float, float], z: tuple[float, float]
     return p, np.tile(np.asarray(normal, float), (len(p), 1))
 
 
+def _refined(parts: list[tuple[np.ndarray, np.ndarray]], cfg: StructureConfig | None = None) -> list[np.ndarray]:
+    """``refine_labels`` of the surface made of ``parts`` (points, normals) with no perception
+    votes at all, split back into the parts' labels."""
+    pos = np.vstack([p for p, _ in parts])
+    nrm = np.vstack([n for _, n in parts])
+    n = len(pos)
+    nothing = LabelFusion(np.full(n, Label.OTHER, np.uint8), np.zeros(n, np.float32), np.zeros(n + 1, np.int64),
+                          np.zeros(0, np.int32), np.zeros((n, len(MAP_LABELS)), np.float32))
+    labels = refine_labels(pos, nrm, nothing, cfg or StructureConfig()).labels
+    start = np.cumsum([0] + [len(p) for p, _ in parts])
+    return [labels[a:b] for a, b in itertools.pairwise(start)]
+
+
 def test_a_desk_under_a_noisy_ceiling_is_no_wall():
     # A hall: floor, a wall at y = 3 up to the 2.8 m ceiling, a 0.72 m desk front at y = 1, and a
     # ceiling of which every third patch faces sideways (as a fused ceiling's noise does).
@@ -133,14 +146,7 @@ def test_a_desk_under_a_noisy_ceiling_is_no_wall():
     ceiling, normals = _grid((0, 2), (0, 3), (2.8, 2.8), (0, 0, -1))
     normals[::3] = (1, 0, 0)
     parts.append((ceiling, normals))
-    pos = np.vstack([p for p, _ in parts])
-    nrm = np.vstack([n for _, n in parts])
-    n = len(pos)
-    nothing = LabelFusion(np.full(n, Label.OTHER, np.uint8), np.zeros(n, np.float32), np.zeros(n + 1, np.int64),
-                          np.zeros(0, np.int32), np.zeros((n, len(MAP_LABELS)), np.float32))
-    labels = refine_labels(pos, nrm, nothing).labels
-    start = np.cumsum([0] + [len(p) for p, _ in parts])
-    floor, wall, desk, ceil = (labels[a:b] for a, b in itertools.pairwise(start))
+    floor, wall, desk, ceil = _refined(parts)
     assert np.all(floor == Label.FLOOR) and np.mean(wall == Label.WALL) > 0.98
     assert np.all(desk == Label.OBSTACLE)  # the ceiling's sideways patches above it reach 2.8 m
     assert not np.any(ceil[::3][(ceiling[::3, 1] < 2.8)] == Label.WALL)
@@ -152,15 +158,8 @@ def test_a_long_wall_seen_only_low_is_a_wall_and_boxes_stay_obstacles():
     # but low cabinet front (2 m, 0.45 m high) are not.
     parts = [_grid((0, 4), (0, 2), (0, 0), (0, 0, 1)), _grid((0, 4), (2, 2), (0.04, 1.3), (0, -1, 0)),
              _grid((1.0, 1.6), (1, 1), (0.04, 0.6), (0, -1, 0)), _grid((2.0, 4.0), (0.5, 0.5), (0.04, 0.45), (0, -1, 0))]
-    pos = np.vstack([p for p, _ in parts])
-    nrm = np.vstack([n for _, n in parts])
-    n = len(pos)
-    nothing = LabelFusion(np.full(n, Label.OTHER, np.uint8), np.zeros(n, np.float32), np.zeros(n + 1, np.int64),
-                          np.zeros(0, np.int32), np.zeros((n, len(MAP_LABELS)), np.float32))
-    start = np.cumsum([0] + [len(p) for p, _ in parts])
-    labels = refine_labels(pos, nrm, nothing).labels
-    floor, wall, box, cabinet = (labels[a:b] for a, b in itertools.pairwise(start))
+    floor, wall, box, cabinet = _refined(parts)
     assert np.all(floor == Label.FLOOR) and np.mean(wall == Label.WALL) > 0.98
     assert np.all(box == Label.OBSTACLE) and np.all(cabinet == Label.OBSTACLE)
-    without = refine_labels(pos, nrm, nothing, StructureConfig(wall_plane_min_length_m=None)).labels
-    assert np.mean(without[start[1]:start[2]] == Label.WALL) < 0.02  # the height rule alone: "obstacle"
+    without = _refined(parts, StructureConfig(wall_plane_min_length_m=None))[1]
+    assert np.mean(without == Label.WALL) < 0.02  # the height rule alone: "obstacle"
