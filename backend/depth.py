@@ -38,6 +38,7 @@ from reconstruction.depth import (
     fill_planar,
     fit_to_points,
     plane_sweep,
+    refine_depth,
     scale_intrinsics,
     select_neighbours,
 )
@@ -92,10 +93,14 @@ def _key(cfg: DepthConfig, pose_run: int) -> str:
     return hashlib.sha1(text.encode()).hexdigest()[:12]
 
 
+def _to_grey(bgr: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY).astype(np.float32)
+
+
 def _grey(path: str, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
     """(grey float32, RGB uint8) of the image at ``size`` (w, h)."""
     bgr = cv2.resize(decode_image(Path(path)), size, interpolation=cv2.INTER_AREA)
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY).astype(np.float32), cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    return _to_grey(bgr), cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
 def _sweep_frame(job: dict) -> dict:
@@ -107,12 +112,17 @@ def _sweep_frame(job: dict) -> dict:
     size = tuple(job["size"])
     cfg = StereoConfig(**job["stereo"])
     try:
-        ref, _ = _grey(job["path"], size)
-        others = [_grey(p, size)[0] for p in job["neighbour_paths"]]
+        full = [decode_image(Path(p)) for p in [job["path"], *job["neighbour_paths"]]]
     except FrameSourceError as exc:
         return {"idx": job["idx"], "error": str(exc)}
-    depth, score = plane_sweep(ref, np.asarray(job["K"]), np.asarray(job["pose"]), others,
-                               [np.asarray(p) for p in job["neighbour_poses"]], job["near"], job["far"], cfg)
+    ref, *others = [_to_grey(cv2.resize(b, size, interpolation=cv2.INTER_AREA)) for b in full]
+    K, pose, poses = np.asarray(job["K"]), np.asarray(job["pose"]), [np.asarray(p) for p in job["neighbour_poses"]]
+    depth, score = plane_sweep(ref, K, pose, others, poses, job["near"], job["far"], cfg)
+    (H, W), (w, h) = full[0].shape[:2], size
+    if cfg.refine and W > w:  # the images have more pixels than the sweep used
+        step = (1.0 / job["near"] - 1.0 / job["far"]) / max(cfg.planes - 1, 1)
+        depth = refine_depth(depth, K, _to_grey(full[0]), scale_intrinsics(K, W / w, H / h), pose,
+                             [_to_grey(b) for b in full[1:]], poses, step, cfg)
     np.savez_compressed(out, depth=depth, score=score, seconds=time.perf_counter() - t0)
     return {"idx": job["idx"]}
 

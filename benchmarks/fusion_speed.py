@@ -4,7 +4,7 @@
 
 The sequence's ground-truth poses stand in for the pose stage's (posing is timed by
 pose_speed.py); everything else is what the depth and fuse stages run: plane sweep against the
-four nearest neighbours at 320 px, the neighbour consistency check, the segment-plane hole
+four nearest neighbours at 320 px, its refinement at 640 px, the neighbour consistency check, the segment-plane hole
 filling, then TSDF integration of the resulting depth maps, mesh and cloud extraction, and
 label fusion. Depth for a drive runs in two such processes (the stage's workers); fusion in one.
 """
@@ -26,6 +26,7 @@ from reconstruction.depth import (
     consistency,
     fill_planar,
     plane_sweep,
+    refine_depth,
     scale_intrinsics,
     select_neighbours,
 )
@@ -47,24 +48,31 @@ def main() -> None:
     seq = read_sequence(args.sequence, limit=args.frames)
     cfg = StereoConfig()
     fx, fy, cx, cy = seq.intrinsics
-    grey, rgb = {}, {}
+    grey, rgb, full = {}, {}, {}
     for i, name in enumerate(seq.names):
         img = cv2.imread(str(seq.folder / name))
         if img.shape[:2] != (480, 640):
             img = cv2.resize(img, (640, 480), interpolation=cv2.INTER_AREA)
+        full[i] = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY).astype(np.float32)
         small = cv2.resize(img, (cfg.width, cfg.width * 3 // 4), interpolation=cv2.INTER_AREA)
         grey[i] = cv2.cvtColor(small, cv2.COLOR_BGR2GRAY).astype(np.float32)
         rgb[i] = cv2.cvtColor(small, cv2.COLOR_BGR2RGB)
-    K = scale_intrinsics(np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]]), cfg.width / 640)
+    K_full = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+    K = scale_intrinsics(K_full, cfg.width / 640)
     poses = {i: np.linalg.inv(seq.world_from_cam[i])[:3] for i in range(len(seq.names))}
-    t: dict[str, list[float]] = {"sweep": [], "consistency": [], "fill": []}
+    t: dict[str, list[float]] = {"sweep": [], "refine": [], "consistency": [], "fill": []}
+    near, far = 0.3, 10.0
     raw, score, nbs = {}, {}, {}
     for i in poses:
         nbs[i] = select_neighbours(i, poses, 2.0, cfg)
         c = time.perf_counter()
         raw[i], score[i] = plane_sweep(grey[i], K, poses[i], [grey[j] for j in nbs[i]], [poses[j] for j in nbs[i]],
-                                       0.3, 10.0, cfg)
+                                       near, far, cfg)
         t["sweep"].append(time.perf_counter() - c)
+        c = time.perf_counter()
+        raw[i] = refine_depth(raw[i], K, full[i], K_full, poses[i], [full[j] for j in nbs[i]],
+                              [poses[j] for j in nbs[i]], (1 / near - 1 / far) / (cfg.planes - 1), cfg)
+        t["refine"].append(time.perf_counter() - c)
     frames = []
     for i in poses:
         c = time.perf_counter()

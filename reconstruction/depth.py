@@ -11,7 +11,8 @@ cannot handle): fronto-parallel planes of the reference camera, uniform in inver
 the range of the SfM points it saw; each neighbour image is warped onto the reference through
 each plane's homography, matched by zero-mean normalised cross-correlation (ZNCC) over a
 window, and the best ``best_of`` neighbours' scores are averaged (a pixel occluded in one
-neighbour is seen by another). Winner-takes-all over the planes with a parabolic sub-plane fit.
+neighbour is seen by another). Winner-takes-all over the planes with a parabolic sub-plane fit,
+then (:func:`refine_depth`) a local search around each depth at the images' full resolution.
 A pixel keeps its depth when its best score is high and clearly above its score at distant
 depths, and (:func:`consistency`) when neighbours' depth maps agree with it geometrically.
 """
@@ -54,6 +55,12 @@ class StereoConfig:
     #: Planes parallel to the floor: this many, within +-floor_span camera heights of it.
     floor_planes: int = 9
     floor_span: float = 0.1
+    #: Refine each depth at the images' own resolution (:func:`refine_depth`): samples over a
+    #: span of sweep steps, and the ZNCC window there (pixels of the full image).
+    refine: bool = True
+    refine_samples: int = 9
+    refine_span: float = 2.0
+    refine_window: int = 9
     #: Hole filling by segment planes (:func:`fill_planar`); False keeps stereo's holes.
     fill: bool = True
     segment_scale: float = 200.0
@@ -130,23 +137,33 @@ def _sweep(ref: np.ndarray, mu_r: np.ndarray, var_r: np.ndarray, K: np.ndarray, 
             H = K @ (R + np.outer(t, normal) / d) @ K_inv
             warped = cv2.warpPerspective(img, H, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                          borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
-            # Off the other image: NaN. (Not NaN pixels in the box filters: their running sums
-            # would carry a NaN along the whole row.)
-            seen = _box((warped >= 0).astype(np.float32), k) > 0.999
-            mu_w = _box(warped, k)
-            var_w = _box(warped * warped, k) - mu_w * mu_w
-            cov = _box(ref * warped, k) - mu_r * mu_w
-            scores[o] = np.where(seen, cov / np.sqrt(np.maximum(var_r * var_w, 1e-6)), np.nan)
-        # Mean of the best ``need`` neighbours that see the pixel (NaN where fewer do), by
-        # repeated max: a sort along the neighbours took a third of the sweep.
-        filled = np.where(np.isnan(scores), -np.inf, scores)
-        total = np.zeros((h, w), np.float32)
-        for _ in range(need):
-            best = filled.argmax(axis=0)[None]
-            total += np.take_along_axis(filled, best, 0)[0]
-            np.put_along_axis(filled, best, -np.inf, 0)
-        cost[p] = np.where(np.isfinite(total), total / need, np.nan)
+            scores[o] = _zncc(ref, mu_r, var_r, warped, k)
+        cost[p] = _best_of(scores, need)
     return cost
+
+
+def _zncc(ref: np.ndarray, mu_r: np.ndarray, var_r: np.ndarray, warped: np.ndarray, k: int) -> np.ndarray:
+    """(H, W) ZNCC over k x k windows of ``ref`` (window means and variances given) and a
+    neighbour ``warped`` onto it, -1 where it fell off the neighbour: NaN where the window
+    leaves the neighbour. (Not NaN pixels in the box filters: their running sums would carry a
+    NaN along the whole row.)"""
+    seen = _box((warped >= 0).astype(np.float32), k) > 0.999
+    mu_w = _box(warped, k)
+    var_w = _box(warped * warped, k) - mu_w * mu_w
+    cov = _box(ref * warped, k) - mu_r * mu_w
+    return np.where(seen, cov / np.sqrt(np.maximum(var_r * var_w, 1e-6)), np.nan)
+
+
+def _best_of(scores: np.ndarray, need: int) -> np.ndarray:
+    """(H, W) mean of the best ``need`` of (N, H, W) neighbour scores that see the pixel (NaN
+    where fewer do), by repeated max: a sort along the neighbours took a third of the sweep."""
+    filled = np.where(np.isnan(scores), -np.inf, scores)
+    total = np.zeros(scores.shape[1:], np.float32)
+    for _ in range(need):
+        best = filled.argmax(axis=0)[None]
+        total += np.take_along_axis(filled, best, 0)[0]
+        np.put_along_axis(filled, best, -np.inf, 0)
+    return np.where(np.isfinite(total), total / need, np.nan)
 
 
 def _winner(cost: np.ndarray, params: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -219,6 +236,73 @@ def plane_sweep(ref: np.ndarray, K: np.ndarray, ref_pose: np.ndarray, others: li
     ok = ((var_r >= cfg.min_texture ** 2) & (best >= cfg.min_score) & (best - mean >= cfg.min_margin)
           & interior & np.isfinite(depth))
     return (np.where(ok, depth, np.nan).astype(np.float32), np.where(ok, best, 0.0).astype(np.float32))
+
+
+def refine_depth(depth: np.ndarray, K: np.ndarray, ref: np.ndarray, K_ref: np.ndarray, ref_pose: np.ndarray,
+                 others: list[np.ndarray], other_poses: list[np.ndarray], step: float, cfg: StereoConfig
+                 ) -> np.ndarray:
+    """Refine a sweep's depth at the images' higher resolution: a local search around each pixel's
+    depth, ``cfg.refine_samples`` inverse depths spanning ``cfg.refine_span`` sweep steps, each
+    neighbour warped pixel by pixel through the depth map itself (so a slanted floor is warped as
+    slanted) and matched by ZNCC over ``cfg.refine_window``, with the sweep's best-of
+    aggregation and a parabolic fit. Disparity precision grows with resolution: far surfaces,
+    which a 320 px sweep places within ~1 % (5 cm at 5 m), are where this counts.
+
+    Args:
+        depth: (h, w) float32 metres at the sweep's resolution (intrinsics ``K``), NaN unknown.
+        ref: (H, W) float32 grey reference image at the higher resolution (intrinsics
+            ``K_ref``); ``others`` the neighbours' at the same size.
+        ref_pose, other_poses: (3, 4) cam_from_world.
+        step: the sweep's step between planes in inverse depth (1/m).
+    Returns:
+        (h, w) float32 metres: the refined depth where the local search found an interior peak
+        scoring at least ``cfg.min_score``, else ``depth``'s own value.
+    """
+    h, w = depth.shape
+    H, W = ref.shape
+    k = cfg.refine_window
+    full = cv2.resize(depth, (W, H), interpolation=cv2.INTER_NEAREST)
+    known = np.isfinite(full)
+    if not known.any() or not others:
+        return depth
+    mu_r = _box(ref, k)
+    var_r = np.maximum(_box(ref * ref, k) - mu_r * mu_r, 0)
+    v, u = np.indices((H, W), dtype=np.float32)
+    rays = np.einsum("ij,jhw->ihw", np.linalg.inv(K_ref).astype(np.float32),
+                     np.stack([u + 0.5, v + 0.5, np.ones_like(u)]))
+    inv0 = np.where(known, 1.0 / np.where(known, full, 1.0), 0.0).astype(np.float32)
+    R_r, t_r = ref_pose[:, :3], ref_pose[:, 3]
+    # The point at depth z on a reference pixel's ray is at A z + b in a neighbour's pixels (homogeneous).
+    proj = []
+    for P in other_poses:
+        R = P[:, :3] @ R_r.T
+        proj.append((np.einsum("ij,jhw->ihw", (K_ref @ R).astype(np.float32), rays),
+                     (K_ref @ (P[:, 3] - R @ t_r)).astype(np.float32)))
+    need = min(cfg.best_of, len(others))
+    offsets = np.linspace(-0.5, 0.5, cfg.refine_samples) * cfg.refine_span * step
+    cost = np.empty((len(offsets), H, W), np.float32)
+    for s, off in enumerate(offsets):
+        with np.errstate(divide="ignore"):
+            z = np.where(inv0 + off > 0, 1.0 / (inv0 + off), np.nan).astype(np.float32)  # depth of each sample
+        scores = np.empty((len(others), H, W), np.float32)
+        for o, (img, (A, b)) in enumerate(zip(others, proj)):
+            x = A * z + b[:, None, None]
+            with np.errstate(invalid="ignore", divide="ignore"):
+                mx, my = x[0] / x[2] - 0.5, x[1] / x[2] - 0.5
+            bad = ~(np.isfinite(mx) & np.isfinite(my) & (x[2] > 0))
+            mx[bad], my[bad] = -10.0, -10.0
+            warped = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
+            scores[o] = _zncc(ref, mu_r, var_r, warped, k)
+        cost[s] = _best_of(scores, need)
+    score, off, interior = _winner(cost, offsets)
+    good = known & interior & (score >= cfg.min_score) & (inv0 + off > 0)
+    refined = np.where(good, 1.0 / np.where(good, inv0 + off, 1.0), 0.0).astype(np.float32)
+    # Back to the sweep's pixels: the mean over each pixel's area of the refined values.
+    num = cv2.resize(refined, (w, h), interpolation=cv2.INTER_AREA)
+    den = cv2.resize(good.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = num / den
+    return np.where(np.isfinite(depth) & (den >= 0.5), mean, depth).astype(np.float32)
 
 
 def consistency(depth: np.ndarray, K: np.ndarray, pose: np.ndarray, other_depths: list[np.ndarray],

@@ -13,6 +13,7 @@ from reconstruction.depth import (
     fill_planar,
     fit_to_points,
     plane_sweep,
+    refine_depth,
     scale_intrinsics,
     select_neighbours,
 )
@@ -25,14 +26,19 @@ def _frame(drive, i):
     return cv2.cvtColor(img, cv2.COLOR_BGR2GRAY).astype(np.float32), cv2.cvtColor(img, cv2.COLOR_BGR2RGB), depth, pose
 
 
-def test_plane_sweep_recovers_the_demo_drives_depth(small_drive):
+def _stereo_scene(small_drive) -> tuple:
+    """K, frames 2-11 of the 320x240 demo drive (as :func:`_frame`), their poses, and frame 6's
+    stereo neighbours."""
     drive = small_drive / "v1"
-    K = np.loadtxt(drive / "camera-intrinsics.txt")
     frames = {i: _frame(drive, i) for i in range(2, 12)}
     poses = {i: f[3] for i, f in frames.items()}
+    return np.loadtxt(drive / "camera-intrinsics.txt"), frames, poses, select_neighbours(6, poses, 3.0, StereoConfig())
+
+
+def test_plane_sweep_recovers_the_demo_drives_depth(small_drive):
+    K, frames, poses, nb = _stereo_scene(small_drive)
     cfg = StereoConfig()
     i = 6
-    nb = select_neighbours(i, poses, 3.0, cfg)
     assert nb[:2] == [5, 7] and len(nb) == cfg.neighbours  # nearest first, before and after
     grey, rgb, truth, pose = frames[i]
     depth, score = plane_sweep(grey, K, pose, [frames[j][0] for j in nb], [poses[j] for j in nb], 0.4, 10.0, cfg)
@@ -53,6 +59,30 @@ def test_plane_sweep_recovers_the_demo_drives_depth(small_drive):
     assert new.sum() > 0.4 * (~np.isfinite(holed)).sum()  # measured: half
     assert np.median(np.abs(filled[new] - truth[new]) / truth[new]) < 0.03
     assert np.all(conf[new] <= cfg.fill_confidence)
+
+
+def test_refinement_at_the_images_resolution_sharpens_far_depth(small_drive):
+    # Swept at half the images' resolution (160x120), refined at 320x240 against the true depth.
+    K, frames, poses, nb = _stereo_scene(small_drive)
+    cfg = StereoConfig()
+    grey, _, truth, pose = frames[6]
+
+    def half(img):
+        return cv2.resize(img, (160, 120), interpolation=cv2.INTER_AREA)
+
+    K_half = scale_intrinsics(K, 0.5)
+    depth, _ = plane_sweep(half(grey), K_half, pose, [half(frames[j][0]) for j in nb], [poses[j] for j in nb],
+                           0.4, 10.0, cfg)
+    step = (1 / 0.4 - 1 / 10.0) / (cfg.planes - 1)
+    refined = refine_depth(depth, K_half, grey, K, pose, [frames[j][0] for j in nb], [poses[j] for j in nb],
+                           step, cfg)
+    assert np.array_equal(np.isfinite(refined), np.isfinite(depth))  # refines; never adds or drops
+    true_half = half(truth)
+    # Measured: median error 2.01 -> 1.67 % within 2 m, 1.87 -> 1.57 % beyond.
+    for lo, hi, gain in ((0.0, 2.0, 0.9), (2.0, 10.0, 0.9)):
+        sel = np.isfinite(depth) & (true_half > lo) & (true_half <= hi)
+        before, after = (np.median(np.abs(d[sel] - true_half[sel]) / true_half[sel]) for d in (depth, refined))
+        assert after < gain * before
 
 
 def test_scale_intrinsics_keeps_pixel_centres():
