@@ -119,10 +119,12 @@ def _sweep_frame(job: dict) -> dict:
     K, pose, poses = np.asarray(job["K"]), np.asarray(job["pose"]), [np.asarray(p) for p in job["neighbour_poses"]]
     depth, score = plane_sweep(ref, K, pose, others, poses, job["near"], job["far"], cfg)
     (H, W), (w, h) = full[0].shape[:2], size
-    if cfg.refine and W > w:  # the images have more pixels than the sweep used
+    fine = (min(W, cfg.refine_width), round(H * min(W, cfg.refine_width) / W))
+    if cfg.refine and fine[0] > w:  # the images have more pixels than the sweep used
+        greys = [_to_grey(b if fine[0] == W else cv2.resize(b, fine, interpolation=cv2.INTER_AREA)) for b in full]
         step = (1.0 / job["near"] - 1.0 / job["far"]) / max(cfg.planes - 1, 1)
-        depth = refine_depth(depth, K, _to_grey(full[0]), scale_intrinsics(K, W / w, H / h), pose,
-                             [_to_grey(b) for b in full[1:]], poses, step, cfg)
+        depth = refine_depth(depth, K, greys[0], scale_intrinsics(K, fine[0] / w, fine[1] / h), pose, greys[1:],
+                             poses, step, cfg)
     np.savez_compressed(out, depth=depth, score=score, seconds=time.perf_counter() - t0)
     return {"idx": job["idx"]}
 

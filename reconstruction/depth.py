@@ -58,6 +58,9 @@ class StereoConfig:
     #: Refine each depth at the images' own resolution (:func:`refine_depth`): samples over a
     #: span of sweep steps, and the ZNCC window there (pixels of the full image).
     refine: bool = True
+    #: At most this wide (pixels), twice the sweep's: a 1920 px phone video refined at its own
+    #: width would cost 9 times as much.
+    refine_width: int = 640
     refine_samples: int = 9
     refine_span: float = 2.0
     refine_window: int = 9

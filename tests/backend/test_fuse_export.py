@@ -189,3 +189,51 @@ def test_eval_fusion_measures_a_short_drive(small_drive, tmp_path, capsys):
     assert r["fusion_check_median_m"] < 0.005  # the ground truth through our TSDF reproduces the meshes
     assert r["label_accuracy"]["floor"] > 0.9  # 97.0-98.8 % in three runs
     assert "accuracy" in capsys.readouterr().out
+
+
+def test_depth_stage_refines_up_to_refine_width(small_drive, tmp_path):
+    # Frame 6 of the 320x240 drive swept at 160 px, refined at most at refine_width: not at all
+    # at the sweep's own width (so a 1920 px video is refined at 640 px, not at 1920).
+    from dataclasses import asdict
+
+    import cv2
+
+    from backend.depth import _sweep_frame
+    from reconstruction.depth import (
+        StereoConfig,
+        plane_sweep,
+        scale_intrinsics,
+        select_neighbours,
+    )
+
+    drive = small_drive / "v1"
+    poses = {i: np.linalg.inv(np.loadtxt(drive / f"frame-{i:06d}.pose.txt"))[:3] for i in range(2, 12)}
+    paths = {i: str(drive / f"frame-{i:06d}.color.png") for i in poses}
+    K = scale_intrinsics(np.loadtxt(drive / "camera-intrinsics.txt"), 0.5)
+    nb = select_neighbours(6, poses, 3.0, StereoConfig())
+
+    def stage_depth(refine_width: int) -> np.ndarray:
+        cache = tmp_path / str(refine_width)
+        cache.mkdir()
+        job = {"idx": 6, "path": paths[6], "size": [160, 120], "cache": str(cache),
+               "stereo": asdict(StereoConfig(width=160, refine_width=refine_width)), "K": K.tolist(),
+               "pose": poses[6].tolist(), "near": 0.4, "far": 10.0, "neighbours": nb,
+               "neighbour_paths": [paths[j] for j in nb], "neighbour_poses": [poses[j].tolist() for j in nb]}
+        assert "error" not in _sweep_frame(job)
+        return np.load(cache / "raw-6.npz")["depth"]
+
+    def grey(i):
+        img = cv2.resize(cv2.imread(paths[i]), (160, 120), interpolation=cv2.INTER_AREA)
+        return cv2.cvtColor(img, cv2.COLOR_BGR2GRAY).astype(np.float32)
+
+    swept, _ = plane_sweep(grey(6), K, poses[6], [grey(j) for j in nb], [poses[j] for j in nb], 0.4, 10.0,
+                           StereoConfig(width=160))
+    at = {w: stage_depth(w) for w in (160, 240, 320)}
+    ok = np.isfinite(swept)
+    assert all(np.array_equal(np.isfinite(d), ok) for d in at.values())
+    assert np.array_equal(at[160][ok], swept[ok])  # no refinement at the sweep's width
+    assert not np.array_equal(at[240][ok], swept[ok]) and not np.array_equal(at[240][ok], at[320][ok])
+    truth = cv2.imread(str(drive / "frame-000006.depth.png"), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000
+    truth = cv2.resize(truth, (160, 120), interpolation=cv2.INTER_AREA)
+    err = {k: np.median(np.abs(d[ok] - truth[ok]) / truth[ok]) for k, d in [("swept", swept), *at.items()]}
+    assert err[320] < 0.9 * err["swept"]  # measured: 1.97 -> 1.63 % (at 240 px: 1.93 %)
