@@ -123,6 +123,18 @@ def _box(img: np.ndarray, k: int) -> np.ndarray:
     return cv2.boxFilter(img, cv2.CV_32F, (k, k), borderType=cv2.BORDER_REFLECT)
 
 
+def _window_stats(img: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """(H, W) mean and variance of ``img`` over k x k windows."""
+    mu = _box(img, k)
+    return mu, np.maximum(_box(img * img, k) - mu * mu, 0)
+
+
+def _rays(K: np.ndarray, h: int, w: int, dtype: type) -> np.ndarray:
+    """(3, h, w) rays through the pixel centres, z = 1 (camera coordinates)."""
+    v, u = np.indices((h, w), dtype=dtype)
+    return np.einsum("ij,jhw->ihw", np.linalg.inv(K).astype(dtype), np.stack([u + 0.5, v + 0.5, np.ones_like(u)]))
+
+
 def _sweep(ref: np.ndarray, mu_r: np.ndarray, var_r: np.ndarray, K: np.ndarray, others: list[np.ndarray],
            rel: list[tuple[np.ndarray, np.ndarray]], normal: np.ndarray, offsets: np.ndarray,
            cfg: StereoConfig) -> np.ndarray:
@@ -204,15 +216,13 @@ def plane_sweep(ref: np.ndarray, K: np.ndarray, ref_pose: np.ndarray, others: li
         winning aggregated ZNCC (0 where depth is NaN).
     """
     h, w = ref.shape
-    mu_r = _box(ref, cfg.window)
-    var_r = np.maximum(_box(ref * ref, cfg.window) - mu_r * mu_r, 0)
+    mu_r, var_r = _window_stats(ref, cfg.window)
     R_r, t_r = ref_pose[:, :3], ref_pose[:, 3]
     rel = []
     for P in other_poses:
         R = P[:, :3] @ R_r.T  # other_from_ref
         rel.append((R, P[:, 3] - R @ t_r))
-    v, u = np.indices((h, w), dtype=np.float64)
-    rays = np.einsum("ij,jhw->ihw", np.linalg.inv(K), np.stack([u + 0.5, v + 0.5, np.ones_like(u)]))
+    rays = _rays(K, h, w, np.float64)
 
     inv = np.linspace(1.0 / near, 1.0 / far, cfg.planes)  # fronto-parallel: n = z axis, d = depth
     fronto = _sweep(ref, mu_r, var_r, K, others, rel, np.array([0.0, 0.0, 1.0]), 1.0 / inv, cfg)
@@ -268,11 +278,8 @@ def refine_depth(depth: np.ndarray, K: np.ndarray, ref: np.ndarray, K_ref: np.nd
     known = np.isfinite(full)
     if not known.any() or not others:
         return depth
-    mu_r = _box(ref, k)
-    var_r = np.maximum(_box(ref * ref, k) - mu_r * mu_r, 0)
-    v, u = np.indices((H, W), dtype=np.float32)
-    rays = np.einsum("ij,jhw->ihw", np.linalg.inv(K_ref).astype(np.float32),
-                     np.stack([u + 0.5, v + 0.5, np.ones_like(u)]))
+    mu_r, var_r = _window_stats(ref, k)
+    rays = _rays(K_ref, H, W, np.float32)
     inv0 = np.where(known, 1.0 / np.where(known, full, 1.0), 0.0).astype(np.float32)
     R_r, t_r = ref_pose[:, :3], ref_pose[:, 3]
     # The point at depth z on a reference pixel's ray is at A z + b in a neighbour's pixels (homogeneous).

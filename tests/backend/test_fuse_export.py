@@ -179,7 +179,8 @@ def test_matte_mesh_is_a_non_metallic_double_sided_glb_with_linear_vertex_colour
 def test_eval_fusion_measures_a_short_drive(small_drive, tmp_path, capsys):
     # `mapreview eval fusion` end to end (our poses, depth and labels against the drive's
     # ground truth) on the first 10 frames of the 320x240 drive: the keys DESIGN.md lists, and
-    # figures near those of the full drive (RESULTS.md: 1.7 cm, 87 %, floor 99 %).
+    # figures near those of the full 640x480 drive (RESULTS.md: 1.4-1.5 cm, 89-90 %, floor 99 %; this
+    # 320x240 drive is not refined, its images being no wider than the depth maps).
     out = tmp_path / "fusion.json"
     assert main(["eval", "fusion", str(small_drive / "v1"), "--limit", "10", "--json", str(out)]) == 0
     r = json.loads(out.read_text())
