@@ -109,13 +109,14 @@ def _pose_config(args: argparse.Namespace, camera_height_default: float | None):
     from dataclasses import replace
 
     from backend.pose import PoseConfig
+    from reconstruction.sfm import with_intrinsics
 
     cfg = PoseConfig()
     height = camera_height_default if args.camera_height is None else args.camera_height
     sfm = replace(cfg.sfm, mapper=args.mapper, matcher=args.matcher,
                   refine_intrinsics=True if args.refine_intrinsics else None)
     if args.intrinsics is not None:
-        sfm = replace(sfm, intrinsics=args.intrinsics, camera_model="PINHOLE")
+        sfm = with_intrinsics(sfm, args.intrinsics)
     return replace(cfg, sfm=sfm,
                    align=replace(cfg.align, camera_height_m=None if height == 0 else height, speed_m_s=args.speed,
                                  scale_factor=args.scale_factor))

@@ -7,10 +7,11 @@ image segments' planes; ``depth-anything-v2``: the ONNX model's relative inverse
 
 Files: ``VERSION/depth/maps-XXXXXXXX/frame-N.depth.png`` (uint16 millimetres, 0 = unknown; a map
 without metric scale uses the steps of :func:`depth_unit`, stored with it) and
-``frame-N.conf.png`` (uint8, confidence × 255), at the stage's width (320 px by default); the
-``depth_maps`` table lists them with their intrinsics. Resumable like ``perceive``: each frame's
-intermediate results go to ``VERSION/depth/cache-KEY/`` (KEY: the config and the pose run) as
-they are computed.
+``frame-N.conf.png`` (uint8, confidence × 255), at the stage's width (320 px by default), of the
+frame's pinhole image (:mod:`reconstruction.lens`: a camera with lens distortion has its images
+undistorted before stereo); the ``depth_maps`` table lists them with their intrinsics.
+Resumable like ``perceive``: each frame's intermediate results go to ``VERSION/depth/cache-KEY/``
+(KEY: the config and the pose run) as they are computed.
 """
 
 from __future__ import annotations
@@ -43,6 +44,7 @@ from reconstruction.depth import (
     select_neighbours,
 )
 from reconstruction.frames import FrameSourceError, decode_image
+from reconstruction.lens import Lens, to_pinhole
 from reconstruction.sfm import camera_matrix
 
 DEPTH_DIR = "depth"
@@ -89,7 +91,9 @@ def read_depth_png(path: Path, unit: float = METRIC_UNIT) -> np.ndarray:
 
 
 def _key(cfg: DepthConfig, pose_run: int) -> str:
-    text = json.dumps({"config": config_dict(cfg) | {"workers": None}, "pose_run": pose_run}, sort_keys=True)
+    # "images": the maps are of the pinhole images (caches from before lenses were honoured differ)
+    text = json.dumps({"config": config_dict(cfg) | {"workers": None}, "pose_run": pose_run, "images": "pinhole"},
+                      sort_keys=True)
     return hashlib.sha1(text.encode()).hexdigest()[:12]
 
 
@@ -97,10 +101,21 @@ def _to_grey(bgr: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY).astype(np.float32)
 
 
-def _grey(path: str, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-    """(grey float32, RGB uint8) of the image at ``size`` (w, h)."""
-    bgr = cv2.resize(decode_image(Path(path)), size, interpolation=cv2.INTER_AREA)
+def _pinhole(path: str, lens: Lens | None) -> np.ndarray:
+    """The frame's BGR image at its own size, as its pinhole image when a lens is given."""
+    bgr = decode_image(Path(path))
+    return bgr if lens is None else to_pinhole(bgr, lens)
+
+
+def _grey(path: str, size: tuple[int, int], lens: Lens | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(grey float32, RGB uint8) of the image (its pinhole image when a lens is given) at ``size`` (w, h)."""
+    bgr = cv2.resize(_pinhole(path, lens), size, interpolation=cv2.INTER_AREA)
     return _to_grey(bgr), cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def _lens(job: dict) -> Lens:
+    model, params, width, height = job["lens"]
+    return Lens(model, tuple(params), width, height)
 
 
 def _sweep_frame(job: dict) -> dict:
@@ -112,7 +127,7 @@ def _sweep_frame(job: dict) -> dict:
     size = tuple(job["size"])
     cfg = StereoConfig(**job["stereo"])
     try:
-        full = [decode_image(Path(p)) for p in [job["path"], *job["neighbour_paths"]]]
+        full = [_pinhole(p, _lens(job)) for p in [job["path"], *job["neighbour_paths"]]]
     except FrameSourceError as exc:
         return {"idx": job["idx"], "error": str(exc)}
     ref, *others = [_to_grey(cv2.resize(b, size, interpolation=cv2.INTER_AREA)) for b in full]
@@ -162,7 +177,7 @@ def _finish_frame(job: dict) -> dict:
     conf = np.where(keep, score * np.clip(agree / max(len(others), 1) + 0.5, 0, 1), 0).astype(np.float32)
     stereo_valid = float(keep.mean())
     if cfg.fill:
-        _, rgb = _grey(job["path"], tuple(job["size"]))
+        _, rgb = _grey(job["path"], tuple(job["size"]), _lens(job))
         depth, conf = fill_planar(depth, conf, rgb, np.asarray(job["K"]), cfg)
     result = _write(cache, idx, depth, conf, float(raw["seconds"]) + time.perf_counter() - t0, job["unit"])
     result["stereo_valid"] = stereo_valid
@@ -190,9 +205,10 @@ def _model_frame(job: dict) -> dict:
         return {"idx": idx, "error": str(exc)}
     pred = _model.inverse_depth(rgb)
     uvz = np.asarray(job["points"], float).reshape(-1, 3)
-    depth = fit_to_points(pred, uvz[:, :2], uvz[:, 2], inverse=True)
+    depth = fit_to_points(pred, uvz[:, :2], uvz[:, 2], inverse=True)  # in the camera's own pixels
     if depth is None:
         return {"idx": idx, "error": f"too few SfM points ({len(uvz)}) to scale the model's depth"}
+    depth = to_pinhole(depth, _lens(job), cv2.INTER_NEAREST)
     conf = np.where(np.isfinite(depth), 0.5, 0).astype(np.float32)
     return _write(cache, idx, depth, conf, time.perf_counter() - t0, job["unit"])
 
@@ -232,6 +248,7 @@ def run(ctx: StageContext) -> dict:
     poses = {r[0]: np.asarray(r[2], float).reshape(3, 4) for r in rows}
     paths = {r[0]: str(ctx.version_dir / r[1]) for r in rows}
     K_full = {r[0]: camera_matrix(r[3], r[4]) for r in rows}
+    lens = {r[0]: [r[3], list(r[4]), r[5], r[6]] for r in rows}
 
     # Per frame: its SfM points' pixels (at the depth size) and depths.
     points: dict[int, np.ndarray] = {}
@@ -253,7 +270,8 @@ def run(ctx: StageContext) -> dict:
     cache.mkdir(parents=True, exist_ok=True)
     stereo = config_dict(cfg.stereo)
     base = {idx: {"idx": idx, "path": paths[idx], "size": list(size), "cache": str(cache), "stereo": stereo, "unit": unit,
-                  "K": scale_intrinsics(K_full[idx], sx, sy).tolist(), "pose": poses[idx].tolist()} for idx in poses}
+                  "lens": lens[idx], "K": scale_intrinsics(K_full[idx], sx, sy).tolist(), "pose": poses[idx].tolist()}
+            for idx in poses}
     bar = ctx.progress(None, "depth")
 
     def tick(done: int, total: int) -> None:

@@ -22,7 +22,7 @@ from backend.pose import PoseConfig, read_intrinsics
 from reconstruction.align import camera_centers
 from reconstruction.pose_metrics import ate_rmse, relative_rotation_error_deg
 from reconstruction.posing import pose_drive
-from reconstruction.sfm import SfmError, configure_logging
+from reconstruction.sfm import SfmError, configure_logging, with_intrinsics
 
 _COLOR = re.compile(r"^(frame-\d+)\.color\.(jpg|jpeg|png)$", re.IGNORECASE)
 
@@ -95,7 +95,7 @@ def eval_poses(folder: Path, cfg: PoseConfig = PoseConfig(), *, stride: int = 1,
     """
     seq = read_sequence(folder, stride, limit)
     if cfg.sfm.intrinsics is None:
-        cfg = replace(cfg, sfm=replace(cfg.sfm, intrinsics=seq.intrinsics, camera_model="PINHOLE"))
+        cfg = replace(cfg, sfm=with_intrinsics(cfg.sfm, seq.intrinsics))
     if seq.drive is not None:
         cfg = replace(cfg, align=replace(cfg.align, camera_height_m=seq.drive["config"]["camera_height_m"]))
     with tempfile.TemporaryDirectory() as tmp:

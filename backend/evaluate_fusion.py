@@ -50,6 +50,7 @@ from reconstruction.fusion import (
     voxel_size,
 )
 from reconstruction.pose_metrics import camera_alignment, rotation_angle_deg
+from reconstruction.sfm import with_intrinsics
 
 SITE, VERSION = "eval", "sequence"
 #: The ground-truth visible surface: what some frame sees within this depth (the fusion's default
@@ -141,7 +142,7 @@ def eval_fusion(folder: Path, *, stride: int = 1, limit: int | None = None, dept
 
     seq = read_sequence(folder, stride, limit)
     height = seq.drive["config"]["camera_height_m"] if seq.drive else None
-    pose = replace(pose, sfm=replace(pose.sfm, intrinsics=seq.intrinsics, camera_model="PINHOLE"),
+    pose = replace(pose, sfm=with_intrinsics(pose.sfm, seq.intrinsics),
                    align=replace(pose.align, camera_height_m=height))
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(work_dir or tmp)

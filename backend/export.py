@@ -132,6 +132,7 @@ def _frame_entry(row: tuple, frame_from_map: np.ndarray) -> dict:
     world_from_cam[:3, :3] = frame_from_map @ T[:, :3].T
     world_from_cam[:3, 3] = frame_from_map @ (-T[:, :3].T @ T[:, 3])
     return {"idx": idx, "image": image, "width": w, "height": h, "K": camera_matrix(model, params).tolist(),
+            "camera_model": model, "camera_params": list(params),  # COLMAP's, with the lens's distortion
             "world_from_cam": world_from_cam.tolist(), "camera_axes": "OpenCV (x right, y down, z forward)"}
 
 

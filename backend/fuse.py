@@ -35,6 +35,7 @@ from reconstruction.fusion import (
     refine_labels,
     voxel_size,
 )
+from reconstruction.lens import Lens, to_pinhole
 
 MAP_PREFIX = "map-"
 
@@ -53,13 +54,22 @@ def map_dirs(version_dir: Path) -> list[Path]:
 
 
 def load_frames(ctx_dir: Path, rows: list[tuple], with_labels: bool) -> tuple[list[FusionFrame], list[str]]:
-    """FusionFrames of the stored depth maps; problems (unreadable files) as notes."""
+    """FusionFrames of the stored depth maps, the images and labels resampled to the depth maps'
+    pinhole images (:mod:`reconstruction.lens`); problems (unreadable files) as notes.
+
+    Args:
+        rows: per frame (idx, image path, cam_from_world, depth path, depth unit, confidence path,
+            depth width, depth height, depth K, labels path or None, camera model, camera params,
+            image width, image height).
+    """
     frames, notes = [], []
-    for idx, image_path, pose, depth_path, unit, conf_path, w, h, K, labels_path in rows:
+    for idx, image_path, pose, depth_path, unit, conf_path, w, h, K, labels_path, *camera in rows:
+        model, params, width, height = camera
+        lens = Lens(model, tuple(params), width, height)
         try:
             depth = read_depth_png(ctx_dir / depth_path, unit)
-            color = cv2.cvtColor(cv2.resize(decode_image(ctx_dir / image_path), (w, h), interpolation=cv2.INTER_AREA),
-                                 cv2.COLOR_BGR2RGB)
+            color = cv2.cvtColor(cv2.resize(to_pinhole(decode_image(ctx_dir / image_path), lens), (w, h),
+                                            interpolation=cv2.INTER_AREA), cv2.COLOR_BGR2RGB)
         except (MapreviewError, FrameSourceError) as exc:
             notes.append(f"frame {idx} left out of the map: {exc}")
             continue
@@ -69,7 +79,7 @@ def load_frames(ctx_dir: Path, rows: list[tuple], with_labels: bool) -> tuple[li
         if with_labels and labels_path:
             lab = cv2.imread(str(ctx_dir / labels_path), cv2.IMREAD_UNCHANGED)
             if lab is not None and lab.ndim == 2:
-                labels = cv2.resize(lab, (w, h), interpolation=cv2.INTER_NEAREST)
+                labels = cv2.resize(to_pinhole(lab, lens, cv2.INTER_NEAREST), (w, h), interpolation=cv2.INTER_NEAREST)
         frames.append(FusionFrame(idx, depth, color, np.asarray(K, float).reshape(3, 3),
                                   np.asarray(pose, float).reshape(3, 4), labels, conf))
     return frames, notes
@@ -87,8 +97,7 @@ def run(ctx: StageContext) -> dict:
         metric = store.is_metric(con, vid)
         rows = con.execute(
             "SELECT f.idx, f.image_path, f.cam_from_world, d.depth_path, d.depth_unit, d.confidence_path, d.width, "
-            "d.height, d.K, "
-            "det.artifact FROM frames f JOIN depth_maps d ON d.version_id = f.version_id AND d.frame_idx = f.idx "
+            "d.height, d.K, det.artifact, f.camera_model, f.camera_params, f.width, f.height FROM frames f JOIN depth_maps d ON d.version_id = f.version_id AND d.frame_idx = f.idx "
             "LEFT JOIN detections det ON det.version_id = f.version_id AND det.frame_idx = f.idx "
             "AND det.module = 'floor' WHERE f.version_id = ? AND f.registered ORDER BY f.idx", [vid]).fetchall()
     if not rows:

@@ -47,6 +47,7 @@ from reconstruction.floor_homography import (
     floor_homography,
 )
 from reconstruction.frames import FrameSourceError, decode_image
+from reconstruction.lens import Lens, to_camera
 from reconstruction.sfm import camera_matrix
 
 #: The version's folder of this stage's files (and its cache).
@@ -143,11 +144,15 @@ def _perceive_frame(job: dict) -> dict:
     else:
         rgb = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
         hint = SceneHint(**job["hint"])
+        depth = None  # the drive's depth map, of the frame's pinhole image
         if job.get("depth_path"):
             try:
-                hint.depth_m = read_depth_png(Path(job["depth_path"]), job["depth_unit"])
+                depth = read_depth_png(Path(job["depth_path"]), job["depth_unit"])
             except MapreviewError:
                 pass  # the drive's depth is a help, not a need: the backend's depth stands in
+            else:
+                lens = Lens(job["lens"][0], tuple(job["lens"][1]), *job["lens"][2:])
+                hint.depth_m = to_camera(depth, lens)
         nb = job.get("neighbour")
         other = cv2.imread(nb["path"], cv2.IMREAD_GRAYSCALE) if nb else None  # evidence only: may fail
         if other is not None and other.shape == img.shape[:2]:
@@ -155,9 +160,10 @@ def _perceive_frame(job: dict) -> dict:
             H = floor_homography(K, np.asarray(job["pose"], float), K, np.asarray(nb["pose"], float))
             if H is not None:
                 hint.floor_evidence = floor_evidence(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY), other, H, hint.horizon_v)
-        if hint.depth_m is not None:  # metric depth: the floor plane's depth says more, where it is known
-            geometric = floor_depth_evidence(hint.depth_m, np.asarray(job["depth_K"], float).reshape(3, 3),
+        if depth is not None:  # metric depth: the floor plane's depth says more, where it is known
+            geometric = floor_depth_evidence(depth, np.asarray(job["depth_K"], float).reshape(3, 3),
                                              np.asarray(job["pose"], float))
+            geometric = np.nan_to_num(to_camera(geometric, lens), nan=0.0)  # 0: no evidence
             geometric = cv2.resize(geometric, (img.shape[1], img.shape[0]), interpolation=cv2.INTER_NEAREST)
             hint.floor_evidence = geometric if hint.floor_evidence is None else \
                 np.where(geometric != 0, geometric, hint.floor_evidence)
@@ -202,8 +208,8 @@ def run(ctx: StageContext) -> dict:
     store = ctx.store
     with store.reader() as con:
         vid = store.require_version(con, ctx.site, ctx.version)
-        rows = con.execute("SELECT idx, image_path, registered, cam_from_world, camera_model, camera_params "
-                           "FROM frames WHERE version_id = ? ORDER BY idx", [vid]).fetchall()
+        rows = con.execute("SELECT idx, image_path, registered, cam_from_world, camera_model, camera_params, "
+                           "width, height FROM frames WHERE version_id = ? ORDER BY idx", [vid]).fetchall()
         metric = store.is_metric(con, vid)
         depth_run = ctx.store.last_run(con, ctx.site, ctx.version, "depth")
         depth_of = {i: (p, u, k) for i, p, u, k in con.execute(
@@ -217,16 +223,17 @@ def run(ctx: StageContext) -> dict:
     out_root = ctx.version_dir / PERCEPTION_DIR
     out_dir = out_root / f"cache-{_key(cfg, depth_run['run_id'] if depth_run and depth_of else None)}"
     out_dir.mkdir(parents=True, exist_ok=True)
-    poses = {idx: np.asarray(pose, float).reshape(3, 4) for idx, _, reg, pose, _, _ in rows if reg and pose}
+    poses = {idx: np.asarray(pose, float).reshape(3, 4) for idx, _, reg, pose, *_ in rows if reg and pose}
     image_of = {idx: ctx.version_dir / image_path for idx, image_path, *_ in rows}
     jobs = []
-    for idx, image_path, registered, pose, model, params in rows:
+    for idx, image_path, registered, pose, model, params, width, height in rows:
         job = {"idx": idx, "path": str(ctx.version_dir / image_path), "out_dir": str(out_dir), "hint": {}}
         if cfg.use_poses and registered and pose is not None and params:
             job.update(_drive_geometry(idx, poses, model, params, seen, metric, image_of))
             if idx in depth_of and metric:
                 job["depth_path"] = str(ctx.version_dir / depth_of[idx][0])
                 job["depth_unit"], job["depth_K"] = depth_of[idx][1], list(depth_of[idx][2])
+                job["lens"] = [model, list(params), width, height]
         jobs.append(job)
     results: dict[int, dict] = {}
     bar = ctx.progress(len(jobs), "perceive")

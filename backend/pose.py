@@ -20,7 +20,7 @@ from backend.errors import MapreviewError
 from backend.stage import Stage, StageContext, config_dict
 from reconstruction.align import AlignConfig
 from reconstruction.posing import pose_drive
-from reconstruction.sfm import SfmConfig, SfmError, configure_logging
+from reconstruction.sfm import SfmConfig, SfmError, configure_logging, with_intrinsics
 
 
 #: The tables this stage fills for a version (besides the pose columns of ``frames``).
@@ -64,7 +64,7 @@ def _resolved(ctx: StageContext) -> PoseConfig:
     path = intrinsics_file(Path(source))
     if path is None:
         return cfg
-    return replace(cfg, sfm=replace(cfg.sfm, intrinsics=read_intrinsics(path), camera_model="PINHOLE"))
+    return replace(cfg, sfm=with_intrinsics(cfg.sfm, read_intrinsics(path)))
 
 
 def is_done(ctx: StageContext) -> bool:

@@ -17,7 +17,7 @@ from __future__ import annotations
 import shutil
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal
 
@@ -60,6 +60,17 @@ class SfmConfig:
     #: Seed of the loop-closure vocabulary. (The mapper is not seeded: a seed makes pycolmap
     #: single-threaded, 2.8x slower on 7-Scenes.)
     seed: int = 0
+
+
+def with_intrinsics(cfg: SfmConfig, intrinsics: tuple[float, float, float, float]) -> SfmConfig:
+    """``cfg`` for a camera of known intrinsics (fx, fy, cx, cy; pixels). Kept fixed (the default)
+    they are a PINHOLE camera; refined (``refine_intrinsics``), the lens's radial distortion is
+    refined with them: SIMPLE_RADIAL for square pixels, else OPENCV. (A camera whose K needs
+    refining usually has a lens that is not pinhole either; 7-Scenes' colour camera converges to
+    k = -0.04, a 2.8 % shift at the image corners.)"""
+    fx, fy = intrinsics[:2]
+    model = "PINHOLE" if not cfg.refine_intrinsics else "SIMPLE_RADIAL" if abs(fx - fy) <= 1e-3 * fx else "OPENCV"
+    return replace(cfg, intrinsics=tuple(intrinsics), camera_model=model)
 
 
 @dataclass

@@ -81,6 +81,8 @@ def test_export_glb_has_label_nodes_y_up_and_metres(fused_ws, tmp_path, capsys):
     assert len(sidecar["frames"]) == _posed(fused_ws) and "Y up" in sidecar["coordinate_frame"]
     heights = np.array([f["world_from_cam"][1][3] for f in sidecar["frames"]])
     assert np.median(heights) == pytest.approx(0.3, abs=0.03) and np.all(np.abs(heights - 0.3) < 0.3)
+    # The drive's given K (camera-intrinsics.txt) is a fixed pinhole camera, with its own parameters.
+    assert {(f["camera_model"], len(f["camera_params"])) for f in sidecar["frames"]} == {("PINHOLE", 4)}
     # Never overwritten unless asked.
     assert main(["--workspace", str(fused_ws), "export", "s", "v1", "--format", "glb", "--out", str(out)]) == 2
     assert "already exists" in capsys.readouterr().err
@@ -210,7 +212,8 @@ def test_depth_stage_refines_up_to_refine_width(small_drive, tmp_path):
     drive = small_drive / "v1"
     poses = {i: np.linalg.inv(np.loadtxt(drive / f"frame-{i:06d}.pose.txt"))[:3] for i in range(2, 12)}
     paths = {i: str(drive / f"frame-{i:06d}.color.png") for i in poses}
-    K = scale_intrinsics(np.loadtxt(drive / "camera-intrinsics.txt"), 0.5)
+    K_image = np.loadtxt(drive / "camera-intrinsics.txt")
+    K = scale_intrinsics(K_image, 0.5)
     nb = select_neighbours(6, poses, 3.0, StereoConfig())
 
     def stage_depth(refine_width: int) -> np.ndarray:
@@ -218,6 +221,7 @@ def test_depth_stage_refines_up_to_refine_width(small_drive, tmp_path):
         cache.mkdir()
         job = {"idx": 6, "path": paths[6], "size": [160, 120], "cache": str(cache),
                "stereo": asdict(StereoConfig(width=160, refine_width=refine_width)), "K": K.tolist(),
+               "lens": ["PINHOLE", K_image[[0, 1, 0, 1], [0, 1, 2, 2]].tolist(), 320, 240],
                "pose": poses[6].tolist(), "near": 0.4, "far": 10.0, "neighbours": nb,
                "neighbour_paths": [paths[j] for j in nb], "neighbour_poses": [poses[j].tolist() for j in nb]}
         assert "error" not in _sweep_frame(job)
@@ -238,3 +242,89 @@ def test_depth_stage_refines_up_to_refine_width(small_drive, tmp_path):
     truth = cv2.resize(truth, (160, 120), interpolation=cv2.INTER_AREA)
     err = {k: np.median(np.abs(d[ok] - truth[ok]) / truth[ok]) for k, d in [("swept", swept), *at.items()]}
     assert err[320] < 0.9 * err["swept"]  # measured: 1.97 -> 1.63 % (at 240 px: 1.93 %)
+
+
+def test_depth_stage_sees_through_the_lens(small_drive, tmp_path):
+    # Frames 2-11 of the 320x240 drive filmed through a barrel lens (SIMPLE_RADIAL, k = -0.1:
+    # ~6 px at the corners): the stage's stereo undistorts them and its depth is of the pinhole
+    # image, as good as from the undistorted frames; taking them for pinhole frames is not.
+    from dataclasses import asdict
+
+    import cv2
+
+    from backend.depth import _sweep_frame
+    from reconstruction.depth import StereoConfig, scale_intrinsics, select_neighbours
+    from reconstruction.lens import Lens, to_camera
+
+    drive = small_drive / "v1"
+    poses = {i: np.linalg.inv(np.loadtxt(drive / f"frame-{i:06d}.pose.txt"))[:3] for i in range(2, 12)}
+    K = np.loadtxt(drive / "camera-intrinsics.txt")
+    lens = Lens("SIMPLE_RADIAL", (K[0, 0], K[0, 2], K[1, 2], -0.1), 320, 240)
+    pinhole = Lens("SIMPLE_RADIAL", (K[0, 0], K[0, 2], K[1, 2], 0.0), 320, 240)
+    paths = {}
+    for i in poses:
+        paths[i] = str(tmp_path / f"lens-{i}.png")
+        cv2.imwrite(paths[i], to_camera(cv2.imread(str(drive / f"frame-{i:06d}.color.png")), lens, cv2.INTER_CUBIC))
+    nb = select_neighbours(6, poses, 3.0, StereoConfig())
+
+    def stage_depth(name: str, lens: Lens, images: dict[int, str]) -> np.ndarray:
+        cache = tmp_path / name
+        cache.mkdir()
+        job = {"idx": 6, "path": images[6], "size": [160, 120], "cache": str(cache),
+               "stereo": asdict(StereoConfig(width=160, refine=False)),
+               "lens": [lens.model, list(lens.params), 320, 240],
+               "K": scale_intrinsics(K, 0.5).tolist(), "pose": poses[6].tolist(), "near": 0.4, "far": 10.0,
+               "neighbours": nb, "neighbour_paths": [images[j] for j in nb],
+               "neighbour_poses": [poses[j].tolist() for j in nb]}
+        assert "error" not in _sweep_frame(job)
+        return np.load(cache / "raw-6.npz")["depth"]
+
+    truth = cv2.imread(str(drive / "frame-000006.depth.png"), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000
+    truth = cv2.resize(truth, (160, 120), interpolation=cv2.INTER_AREA)
+
+    u, v = np.meshgrid(np.arange(160) - 79.5, np.arange(120) - 59.5)
+    outer = np.hypot(u, v) > 50  # the outer pixels, which the lens moves most
+
+    def error(depth: np.ndarray) -> float:
+        ok = np.isfinite(depth) & outer
+        return float(np.median(np.abs(depth[ok] - truth[ok]) / truth[ok]))
+
+    original = {i: str(drive / f"frame-{i:06d}.color.png") for i in poses}
+    err = {"original": error(stage_depth("original", pinhole, original)),
+           "undistorted": error(stage_depth("undistorted", lens, paths)),
+           "ignored": error(stage_depth("ignored", pinhole, paths))}
+    # measured: 1.61 % from the original frames, 1.70 % undistorted, 3.25 % with the lens ignored
+    assert err["undistorted"] < 1.2 * err["original"] and err["ignored"] > 1.5 * err["undistorted"]
+
+
+def test_fusion_reads_images_and_labels_in_the_depth_maps_pinhole_image(tmp_path):
+    # A 64x48 camera with a barrel lens: a bright pixel and an obstacle label where the camera
+    # saw a ray come to the fuse stage where the depth map's pinhole K puts that ray.
+    import cv2
+    import pycolmap
+
+    from backend.depth import write_depth_png
+    from backend.fuse import load_frames
+    from reconstruction.depth import scale_intrinsics
+
+    lens = ("SIMPLE_RADIAL", [60.0, 31.5, 23.5, -0.4], 64, 48)
+    ray = np.array([0.45, 0.35, 1.0])
+    seen = pycolmap.Camera(model=lens[0], width=64, height=48, params=lens[1]).img_from_cam(ray[None])[0]
+    u, v = np.round(seen).astype(int)
+    K = scale_intrinsics(np.array([[60.0, 0, 31.5], [0, 60.0, 23.5], [0, 0, 1]]), 0.5)  # depth maps at 32x24
+    at = np.round(K[:2, :2] @ ray[:2] + K[:2, 2]).astype(int)
+    assert np.abs((seen + 0.5) / 2 - 0.5 - at).min() > 1.3  # the lens moves it by 1.4-1.8 px at 32 px
+    image, labels = np.zeros((48, 64, 3), np.uint8), np.zeros((48, 64), np.uint8)
+    image[v - 1:v + 2, u - 1:u + 2] = 255
+    labels[v - 1:v + 2, u - 1:u + 2] = 4
+    cv2.imwrite(str(tmp_path / "frame.png"), image)
+    cv2.imwrite(str(tmp_path / "labels.png"), labels)
+    write_depth_png(tmp_path / "depth.png", np.full((24, 32), 2.0, np.float32))
+    cv2.imwrite(str(tmp_path / "conf.png"), np.full((24, 32), 255, np.uint8))
+    row = (0, "frame.png", np.eye(4)[:3].ravel().tolist(), "depth.png", 0.001, "conf.png", 32, 24,
+           K.ravel().tolist(), "labels.png", *lens)
+    (frame,), notes = load_frames(tmp_path, [row], with_labels=True)
+    assert not notes
+    brightest = np.unravel_index(np.argmax(frame.color[..., 0]), frame.color.shape[:2])
+    assert (brightest[1], brightest[0]) == tuple(at)
+    assert frame.labels[at[1], at[0]] == 4 and (frame.labels == 4).sum() <= 4
