@@ -178,7 +178,7 @@ def _finish_frame(job: dict) -> dict:
     stereo_valid = float(keep.mean())
     if cfg.fill:
         _, rgb = _grey(job["path"], tuple(job["size"]), _lens(job))
-        depth, conf = fill_planar(depth, conf, rgb, np.asarray(job["K"]), cfg)
+        depth, conf = fill_planar(depth, conf, rgb, np.asarray(job["K"]), cfg, np.asarray(job["pose"]))
     result = _write(cache, idx, depth, conf, float(raw["seconds"]) + time.perf_counter() - t0, job["unit"])
     result["stereo_valid"] = stereo_valid
     return result

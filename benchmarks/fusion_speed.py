@@ -80,7 +80,7 @@ def main() -> None:
         depth = np.where(agree >= 1, raw[i], np.nan).astype(np.float32)
         t["consistency"].append(time.perf_counter() - c)
         c = time.perf_counter()
-        depth, conf = fill_planar(depth, np.where(np.isfinite(depth), score[i], 0), rgb[i], K, cfg)
+        depth, conf = fill_planar(depth, np.where(np.isfinite(depth), score[i], 0), rgb[i], K, cfg, poses[i])
         t["fill"].append(time.perf_counter() - c)
         frames.append(FusionFrame(i, depth, rgb[i], K, poses[i], np.zeros(depth.shape, np.uint8), conf))
     fcfg = FusionConfig()

@@ -37,7 +37,9 @@ class StereoConfig:
     max_view_angle_deg: float = 35.0  #: neighbours look within this angle of the reference
     planes: int = 96
     window: int = 7  #: ZNCC window side (pixels)
-    best_of: int = 2  #: average the best this many neighbours' scores per plane
+    #: Average the best this many neighbours' scores per plane (fewer where fewer see the pixel:
+    #: demo v1 completeness 89.6 -> 90.4 %, half of it at the edges of the drive's first frames).
+    best_of: int = 2
     min_score: float = 0.5  #: smallest ZNCC of the winning plane
     #: The winning score must beat the mean score over all planes by this much (a flat cost
     #: curve, as near the epipole of a forward motion or on blank walls, says nothing).
@@ -139,7 +141,7 @@ def _sweep(ref: np.ndarray, mu_r: np.ndarray, var_r: np.ndarray, K: np.ndarray, 
            rel: list[tuple[np.ndarray, np.ndarray]], normal: np.ndarray, offsets: np.ndarray,
            cfg: StereoConfig) -> np.ndarray:
     """(P, H, W) aggregated ZNCC of the planes ``normal . X = offsets[p]`` (reference camera
-    coordinates); NaN where fewer than ``best_of`` neighbours see the pixel on the plane."""
+    coordinates) (:func:`_best_of`); NaN where no neighbour sees the pixel on the plane."""
     h, w = ref.shape
     k = cfg.window
     K_inv = np.linalg.inv(K)
@@ -170,15 +172,22 @@ def _zncc(ref: np.ndarray, mu_r: np.ndarray, var_r: np.ndarray, warped: np.ndarr
 
 
 def _best_of(scores: np.ndarray, need: int) -> np.ndarray:
-    """(H, W) mean of the best ``need`` of (N, H, W) neighbour scores that see the pixel (NaN
-    where fewer do), by repeated max: a sort along the neighbours took a third of the sweep."""
+    """(H, W) mean of the best ``need`` of (N, H, W) neighbour scores that see the pixel, by
+    repeated max (a sort along the neighbours took a third of the sweep); where fewer see it,
+    the mean of those that do (the edges of a drive's first frame are seen by one neighbour at
+    most), NaN where none does."""
     filled = np.where(np.isnan(scores), -np.inf, scores)
     total = np.zeros(scores.shape[1:], np.float32)
+    count = np.zeros(scores.shape[1:], np.float32)
     for _ in range(need):
         best = filled.argmax(axis=0)[None]
-        total += np.take_along_axis(filled, best, 0)[0]
+        value = np.take_along_axis(filled, best, 0)[0]
+        seen = np.isfinite(value)
+        total += np.where(seen, value, 0)
+        count += seen
         np.put_along_axis(filled, best, -np.inf, 0)
-    return np.where(np.isfinite(total), total / need, np.nan)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(count > 0, total / count, np.nan).astype(np.float32)
 
 
 def _winner(cost: np.ndarray, params: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -380,8 +389,8 @@ def fit_to_points(prediction: np.ndarray, uv: np.ndarray, z: np.ndarray, inverse
     return np.where(np.isfinite(depth) & (depth > 0), depth, np.nan).astype(np.float32)
 
 
-def fill_planar(depth: np.ndarray, confidence: np.ndarray, rgb: np.ndarray, K: np.ndarray, cfg: StereoConfig
-                ) -> tuple[np.ndarray, np.ndarray]:
+def fill_planar(depth: np.ndarray, confidence: np.ndarray, rgb: np.ndarray, K: np.ndarray, cfg: StereoConfig,
+                cam_from_world: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Fill the holes of a stereo depth map with the planes of image segments.
 
     Indoor surfaces are mostly planar and stereo leaves holes where they are blank or seen head
@@ -390,9 +399,14 @@ def fill_planar(depth: np.ndarray, confidence: np.ndarray, rgb: np.ndarray, K: n
     ``plane_inliers`` of them and ``plane_min_valid`` of its pixels valid) gets that plane's
     depth in its holes, with the fit's inlier share times ``fill_confidence`` as confidence.
 
+    With the frame's pose, the floor (z = 0, the pose stage's alignment) is tried first: a
+    segment whose depths lie on it (the same inlier rule) is filled with the floor's own depth
+    rather than its fit, which at grazing angles far ahead tilts with the depths' noise.
+
     Args:
         depth: (H, W) float32 metres, NaN unknown; confidence (H, W) float32 0..1.
         rgb: (H, W, 3) uint8 of the same size; K its intrinsics.
+        cam_from_world: (3, 4) pose in the Z-up world with the floor at z = 0, or None.
     Returns:
         (depth, confidence) with the holes that could be filled filled.
     """
@@ -407,12 +421,22 @@ def fill_planar(depth: np.ndarray, confidence: np.ndarray, rgb: np.ndarray, K: n
     order = np.argsort(seg.ravel(), kind="stable")
     bounds = np.searchsorted(seg.ravel()[order], np.arange(seg.max() + 2))
     rng = np.random.default_rng(0)
+    floor = None
+    if cam_from_world is not None:  # z = 0 in camera coordinates: n . X = d
+        R, t = cam_from_world[:, :3], cam_from_world[:, 3]
+        floor = (R[:, 2], float(R[:, 2] @ t))
     for s in range(seg.max() + 1):
         px = order[bounds[s]:bounds[s + 1]]
         ok = px[valid.ravel()[px]]
         if len(ok) < cfg.plane_inliers or len(ok) < cfg.plane_min_valid * len(px) or len(ok) == len(px):
             continue
         X = rays.reshape(-1, 3)[ok] * depth.ravel()[ok, None]
+        need = max(cfg.plane_inliers, cfg.plane_share * len(X))
+        if floor is not None:
+            count = int(np.sum(np.abs(X @ floor[0] - floor[1]) <= cfg.plane_tol * X[:, 2]))
+            if count >= need:
+                _fill(out, conf, px[~valid.ravel()[px]], rays, floor, X, count, cfg)
+                continue
         best_n, best_count = None, 0
         for _ in range(cfg.plane_iterations):
             a, b, c = X[rng.choice(len(X), 3, replace=False)]
@@ -425,18 +449,24 @@ def fill_planar(depth: np.ndarray, confidence: np.ndarray, rgb: np.ndarray, K: n
             count = int(np.sum(np.abs(X @ n - d) <= cfg.plane_tol * X[:, 2]))
             if count > best_count:
                 best_n, best_count = (n, d), count
-        if best_n is None or best_count < max(cfg.plane_inliers, cfg.plane_share * len(X)):
+        if best_n is None or best_count < need:
             continue
         n, d = best_n
         inl = np.abs(X @ n - d) <= cfg.plane_tol * X[:, 2]
         c0 = X[inl].mean(axis=0)
         n = np.linalg.svd(X[inl] - c0, full_matrices=False)[2][2]
-        d = n @ c0
-        holes = px[~valid.ravel()[px]]
-        denom = rays.reshape(-1, 3)[holes] @ n
-        with np.errstate(divide="ignore", invalid="ignore"):
-            z = d / denom  # rays have z = 1: depth along the optical axis
-        good = np.isfinite(z) & (z > 0) & (z <= cfg.fill_max_factor * float(np.max(X[:, 2])))
-        out.ravel()[holes[good]] = z[good]
-        conf.ravel()[holes[good]] = cfg.fill_confidence * best_count / len(X)
+        _fill(out, conf, px[~valid.ravel()[px]], rays, (n, float(n @ c0)), X, best_count, cfg)
     return out.astype(np.float32), conf.astype(np.float32)
+
+
+def _fill(depth: np.ndarray, conf: np.ndarray, holes: np.ndarray, rays: np.ndarray, plane: tuple[np.ndarray, float],
+          X: np.ndarray, inliers: int, cfg: StereoConfig) -> None:
+    """Give the flat pixel indices ``holes`` the depth of ``plane`` (n . X = d, camera
+    coordinates) where it lies ahead, up to ``fill_max_factor`` times the segment's farthest
+    depth (of its points ``X``), with the fit's inlier share times ``fill_confidence``."""
+    n, d = plane
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = d / (rays.reshape(-1, 3)[holes] @ n)  # rays have z = 1: depth along the optical axis
+    good = np.isfinite(z) & (z > 0) & (z <= cfg.fill_max_factor * float(np.max(X[:, 2])))
+    depth.ravel()[holes[good]] = z[good]
+    conf.ravel()[holes[good]] = cfg.fill_confidence * inliers / len(X)

@@ -101,3 +101,46 @@ def test_fit_to_points_recovers_scale_and_shift_despite_outliers():
     depth = fit_to_points(pred, uv, z, inverse=True)
     assert np.nanmedian(np.abs(depth - truth) / truth) < 0.01
     assert fit_to_points(pred, uv[:5], z[:5], inverse=True) is None  # too few points
+
+
+def test_the_first_frame_gets_depth_where_fewer_than_best_of_neighbours_see(small_drive):
+    # Frame 0 has neighbours ahead only: much of what it sees leaves their view. Pixels seen by
+    # one of them are scored by that one (measured: 70 % of the rows between the top and bottom
+    # tenths get depth, at 2.4 % median error; 50 % at 3.0 % when two had to see every pixel).
+    drive = small_drive / "v1"
+    frames = {i: _frame(drive, i) for i in range(5)}
+    poses = {i: f[3] for i, f in frames.items()}
+    nb = select_neighbours(0, poses, 3.0, StereoConfig())
+    assert nb == [1, 2, 3, 4]
+    grey, _, truth, pose = frames[0]
+    depth, _ = plane_sweep(grey, np.loadtxt(drive / "camera-intrinsics.txt"), pose, [frames[j][0] for j in nb],
+                           [poses[j] for j in nb], 0.4, 10.0, StereoConfig())
+    band = np.s_[24:216]
+    ok = np.isfinite(depth[band]) & (truth[band] > 0)
+    assert ok.mean() > 0.62 and np.median(np.abs(depth[band][ok] - truth[band][ok]) / truth[band][ok]) < 0.03
+
+
+def test_holes_on_the_floor_are_filled_with_the_floor_itself(small_drive):
+    # Frame 6's true depth with 1 % noise and every other pixel a hole: a floor segment's holes
+    # get the depth of the plane fitted to its noisy depths (measured: 0.09 % median error), or
+    # with the pose the floor's own depth (0.02 %: the rendering's own rounding).
+    K, frames, _, _ = _stereo_scene(small_drive)
+    _, rgb, truth, pose = frames[6]
+    cfg = StereoConfig()
+    rays = np.linalg.inv(K) @ np.stack([*np.meshgrid(np.arange(320) + 0.5, np.arange(240) + 0.5), np.ones((240, 320))
+                                        ]).reshape(3, -1)
+    height = (pose[:, :3].T @ (rays * truth.ravel()) + (-(pose[:, :3].T @ pose[:, 3]))[:, None])[2].reshape(240, 320)
+    floor = (truth > 0) & (np.abs(height) < 0.005)
+    noisy = np.where(truth > 0, truth * (1 + 0.01 * np.random.default_rng(1).standard_normal(truth.shape)), np.nan)
+    holed = noisy.astype(np.float32)
+    holed[::2, 1::2] = holed[1::2, ::2] = np.nan
+    conf = np.where(np.isfinite(holed), 1.0, 0.0).astype(np.float32)
+    new = floor & ~np.isfinite(holed)
+
+    def error(filled):
+        got = new & np.isfinite(filled)
+        return got.sum() / new.sum(), float(np.median(np.abs(filled[got] - truth[got]) / truth[got]))
+
+    share_fit, err_fit = error(fill_planar(holed, conf, rgb, K, cfg)[0])
+    share_floor, err_floor = error(fill_planar(holed, conf, rgb, K, cfg, pose)[0])
+    assert share_floor >= share_fit > 0.5 and err_floor < 0.0005 and err_floor < 0.5 * err_fit
