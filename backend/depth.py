@@ -113,11 +113,6 @@ def _grey(path: str, size: tuple[int, int], lens: Lens | None = None) -> tuple[n
     return _to_grey(bgr), cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
-def _lens(job: dict) -> Lens:
-    model, params, width, height = job["lens"]
-    return Lens(model, tuple(params), width, height)
-
-
 def _sweep_frame(job: dict) -> dict:
     """Pass 1: the frame's raw stereo depth and score, kept in the cache."""
     out = Path(job["cache"]) / f"raw-{job['idx']}.npz"
@@ -126,8 +121,9 @@ def _sweep_frame(job: dict) -> dict:
     t0 = time.perf_counter()
     size = tuple(job["size"])
     cfg = StereoConfig(**job["stereo"])
+    lens = Lens(*job["lens"])
     try:
-        full = [_pinhole(p, _lens(job)) for p in [job["path"], *job["neighbour_paths"]]]
+        full = [_pinhole(p, lens) for p in [job["path"], *job["neighbour_paths"]]]
     except FrameSourceError as exc:
         return {"idx": job["idx"], "error": str(exc)}
     ref, *others = [_to_grey(cv2.resize(b, size, interpolation=cv2.INTER_AREA)) for b in full]
@@ -177,7 +173,7 @@ def _finish_frame(job: dict) -> dict:
     conf = np.where(keep, score * np.clip(agree / max(len(others), 1) + 0.5, 0, 1), 0).astype(np.float32)
     stereo_valid = float(keep.mean())
     if cfg.fill:
-        _, rgb = _grey(job["path"], tuple(job["size"]), _lens(job))
+        _, rgb = _grey(job["path"], tuple(job["size"]), Lens(*job["lens"]))
         depth, conf = fill_planar(depth, conf, rgb, np.asarray(job["K"]), cfg, np.asarray(job["pose"]))
     result = _write(cache, idx, depth, conf, float(raw["seconds"]) + time.perf_counter() - t0, job["unit"])
     result["stereo_valid"] = stereo_valid
@@ -208,7 +204,7 @@ def _model_frame(job: dict) -> dict:
     depth = fit_to_points(pred, uvz[:, :2], uvz[:, 2], inverse=True)  # in the camera's own pixels
     if depth is None:
         return {"idx": idx, "error": f"too few SfM points ({len(uvz)}) to scale the model's depth"}
-    depth = to_pinhole(depth, _lens(job), cv2.INTER_NEAREST)
+    depth = to_pinhole(depth, Lens(*job["lens"]), cv2.INTER_NEAREST)
     conf = np.where(np.isfinite(depth), 0.5, 0).astype(np.float32)
     return _write(cache, idx, depth, conf, time.perf_counter() - t0, job["unit"])
 

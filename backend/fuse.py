@@ -64,8 +64,7 @@ def load_frames(ctx_dir: Path, rows: list[tuple], with_labels: bool) -> tuple[li
     """
     frames, notes = [], []
     for idx, image_path, pose, depth_path, unit, conf_path, w, h, K, labels_path, *camera in rows:
-        model, params, width, height = camera
-        lens = Lens(model, tuple(params), width, height)
+        lens = Lens(*camera)
         try:
             depth = read_depth_png(ctx_dir / depth_path, unit)
             color = cv2.cvtColor(cv2.resize(to_pinhole(decode_image(ctx_dir / image_path), lens), (w, h),
@@ -97,7 +96,8 @@ def run(ctx: StageContext) -> dict:
         metric = store.is_metric(con, vid)
         rows = con.execute(
             "SELECT f.idx, f.image_path, f.cam_from_world, d.depth_path, d.depth_unit, d.confidence_path, d.width, "
-            "d.height, d.K, det.artifact, f.camera_model, f.camera_params, f.width, f.height FROM frames f JOIN depth_maps d ON d.version_id = f.version_id AND d.frame_idx = f.idx "
+            "d.height, d.K, det.artifact, f.camera_model, f.camera_params, f.width, f.height "
+            "FROM frames f JOIN depth_maps d ON d.version_id = f.version_id AND d.frame_idx = f.idx "
             "LEFT JOIN detections det ON det.version_id = f.version_id AND det.frame_idx = f.idx "
             "AND det.module = 'floor' WHERE f.version_id = ? AND f.registered ORDER BY f.idx", [vid]).fetchall()
     if not rows:

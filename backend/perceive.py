@@ -151,7 +151,7 @@ def _perceive_frame(job: dict) -> dict:
             except MapreviewError:
                 pass  # the drive's depth is a help, not a need: the backend's depth stands in
             else:
-                lens = Lens(job["lens"][0], tuple(job["lens"][1]), *job["lens"][2:])
+                lens = Lens(*job["lens"])
                 hint.depth_m = to_camera(depth, lens)
         nb = job.get("neighbour")
         other = cv2.imread(nb["path"], cv2.IMREAD_GRAYSCALE) if nb else None  # evidence only: may fail

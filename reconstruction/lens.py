@@ -33,6 +33,9 @@ class Lens:
     width: int  #: calibrated image width, pixels
     height: int  #: calibrated image height, pixels
 
+    def __post_init__(self) -> None:  # the store's lists become a hashable tuple
+        object.__setattr__(self, "params", tuple(float(p) for p in self.params))
+
     @functools.cached_property
     def distorted(self) -> bool:
         """Whether the model has non-zero distortion (False: the camera is its own pinhole image)."""
