@@ -220,7 +220,8 @@ def eval_fusion(folder: Path, *, stride: int = 1, limit: int | None = None, dept
         "icp_scale": icp_scale, "icp_rotation_deg": float(rotation_angle_deg(icp[:3, :3] / icp_scale)),
         "completeness_5cm_by_label": completeness_by_label,
         "fusion_check_median_m": float(np.median(check[np.isfinite(check)])), "reference": reference_kind,
-        "label_accuracy": label_accuracy, "sim3_scale": float(s), "voxel_m": summary["voxel_m"],
+        "label_accuracy": label_accuracy, "sim3_scale": float(s),
+        "voxel_m": summary["voxel_m"], "voxel_gt_m": float(s) * summary["voxel_m"],  # map units; ground truth's metres
         "vertices": summary["vertices"], "depth_valid_fraction": runs["depth"]["valid_fraction"],
         "depth_ms_per_frame": 1000 * runs["depth"]["seconds_per_frame"],
         "integrate_ms_per_frame": summary["ms_per_frame_integrate"], "pipeline_seconds": seconds,
@@ -242,7 +243,7 @@ def format_fusion(r: dict) -> str:
         ("label accuracy", "n/a" if lab is None else ", ".join(
             f"{k} {v:.1%}" for k, v in lab.items() if v is not None)),
         ("depth", f"{r['depth_ms_per_frame']:.0f} ms/frame, {r['depth_valid_fraction']:.1%} of pixels"),
-        ("integration", f"{r['integrate_ms_per_frame']:.0f} ms/frame (voxel {r['voxel_m'] * 100:.2f} cm)"),
+        ("integration", f"{r['integrate_ms_per_frame']:.0f} ms/frame (voxel {r['voxel_gt_m'] * 100:.2f} cm)"),
         ("pipeline", f"{r['seconds_per_frame']:.2f} s/frame end to end"),
     ]
     width = max(len(k) for k, _ in rows)

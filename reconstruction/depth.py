@@ -428,15 +428,17 @@ def fill_planar(depth: np.ndarray, confidence: np.ndarray, rgb: np.ndarray, K: n
     for s in range(seg.max() + 1):
         px = order[bounds[s]:bounds[s + 1]]
         ok = px[valid.ravel()[px]]
-        if len(ok) < cfg.plane_inliers or len(ok) < cfg.plane_min_valid * len(px) or len(ok) == len(px):
+        if len(ok) < cfg.plane_inliers or len(ok) == len(px):
             continue
         X = rays.reshape(-1, 3)[ok] * depth.ravel()[ok, None]
         need = max(cfg.plane_inliers, cfg.plane_share * len(X))
-        if floor is not None:
+        if floor is not None:  # known, not fitted: no least share of valid pixels
             count = int(np.sum(np.abs(X @ floor[0] - floor[1]) <= cfg.plane_tol * X[:, 2]))
             if count >= need:
                 _fill(out, conf, px[~valid.ravel()[px]], rays, floor, X, count, cfg)
                 continue
+        if len(ok) < cfg.plane_min_valid * len(px):
+            continue
         best_n, best_count = None, 0
         for _ in range(cfg.plane_iterations):
             a, b, c = X[rng.choice(len(X), 3, replace=False)]

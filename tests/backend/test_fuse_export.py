@@ -190,6 +190,7 @@ def test_eval_fusion_measures_a_short_drive(small_drive, tmp_path, capsys):
     assert r["frames"] == 10 and r["registered"] >= 9
     assert r["accuracy_median_m"] < 0.03 and r["completeness_5cm"] > 0.75
     assert r["fusion_check_median_m"] < 0.005  # the ground truth through our TSDF reproduces the meshes
+    assert 0.005 < r["voxel_gt_m"] < 0.02  # the voxel in the ground truth's metres (the median depth / 150)
     assert r["label_accuracy"]["floor"] > 0.9  # 97.0-98.8 % in three runs
     assert "accuracy" in capsys.readouterr().out
 
