@@ -400,8 +400,9 @@ def fill_planar(depth: np.ndarray, confidence: np.ndarray, rgb: np.ndarray, K: n
     depth in its holes, with the fit's inlier share times ``fill_confidence`` as confidence.
 
     With the frame's pose, the floor (z = 0, the pose stage's alignment) is tried first: a
-    segment whose depths lie on it (the same inlier rule) is filled with the floor's own depth
-    rather than its fit, which at grazing angles far ahead tilts with the depths' noise.
+    segment whose depths lie on it (the same inlier rule; being known rather than fitted, it needs
+    no least share of valid pixels) is filled with the floor's own depth rather than a fit, which
+    at grazing angles far ahead tilts with the depths' noise.
 
     Args:
         depth: (H, W) float32 metres, NaN unknown; confidence (H, W) float32 0..1.
