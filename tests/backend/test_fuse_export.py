@@ -195,14 +195,39 @@ def test_eval_fusion_measures_a_short_drive(small_drive, tmp_path, capsys):
     assert "accuracy" in capsys.readouterr().out
 
 
+def _sweep_frame_6(drive, images: dict[int, str], cache, stereo, lens: list) -> np.ndarray:
+    """Frame 6's raw depth from the depth stage's first pass (``backend.depth._sweep_frame``) at
+    160x120, its neighbours among frames 2-11 of the 320x240 ``drive`` (true poses); ``images``:
+    the frames' paths, ``lens``: the camera as the store gives it (model, params, 320, 240)."""
+    from dataclasses import asdict
+
+    from backend.depth import _sweep_frame
+    from reconstruction.depth import StereoConfig, scale_intrinsics, select_neighbours
+
+    poses = {i: np.linalg.inv(np.loadtxt(drive / f"frame-{i:06d}.pose.txt"))[:3] for i in range(2, 12)}
+    nb = select_neighbours(6, poses, 3.0, StereoConfig())
+    cache.mkdir()
+    job = {"idx": 6, "path": images[6], "size": [160, 120], "cache": str(cache), "stereo": asdict(stereo),
+           "lens": lens, "K": scale_intrinsics(np.loadtxt(drive / "camera-intrinsics.txt"), 0.5).tolist(),
+           "pose": poses[6].tolist(), "near": 0.4, "far": 10.0, "neighbours": nb,
+           "neighbour_paths": [images[j] for j in nb], "neighbour_poses": [poses[j].tolist() for j in nb]}
+    assert "error" not in _sweep_frame(job)
+    return np.load(cache / "raw-6.npz")["depth"]
+
+
+def _truth_6(drive) -> np.ndarray:
+    """Frame 6's true depth (metres) area-averaged to 160x120."""
+    import cv2
+
+    truth = cv2.imread(str(drive / "frame-000006.depth.png"), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000
+    return cv2.resize(truth, (160, 120), interpolation=cv2.INTER_AREA)
+
+
 def test_depth_stage_refines_up_to_refine_width(small_drive, tmp_path):
     # Frame 6 of the 320x240 drive swept at 160 px, refined at most at refine_width: not at all
     # at the sweep's own width (so a 1920 px video is refined at 640 px, not at 1920).
-    from dataclasses import asdict
-
     import cv2
 
-    from backend.depth import _sweep_frame
     from reconstruction.depth import (
         StereoConfig,
         plane_sweep,
@@ -216,17 +241,11 @@ def test_depth_stage_refines_up_to_refine_width(small_drive, tmp_path):
     K_image = np.loadtxt(drive / "camera-intrinsics.txt")
     K = scale_intrinsics(K_image, 0.5)
     nb = select_neighbours(6, poses, 3.0, StereoConfig())
+    lens = ["PINHOLE", K_image[[0, 1, 0, 1], [0, 1, 2, 2]].tolist(), 320, 240]
 
     def stage_depth(refine_width: int) -> np.ndarray:
-        cache = tmp_path / str(refine_width)
-        cache.mkdir()
-        job = {"idx": 6, "path": paths[6], "size": [160, 120], "cache": str(cache),
-               "stereo": asdict(StereoConfig(width=160, refine_width=refine_width)), "K": K.tolist(),
-               "lens": ["PINHOLE", K_image[[0, 1, 0, 1], [0, 1, 2, 2]].tolist(), 320, 240],
-               "pose": poses[6].tolist(), "near": 0.4, "far": 10.0, "neighbours": nb,
-               "neighbour_paths": [paths[j] for j in nb], "neighbour_poses": [poses[j].tolist() for j in nb]}
-        assert "error" not in _sweep_frame(job)
-        return np.load(cache / "raw-6.npz")["depth"]
+        return _sweep_frame_6(drive, paths, tmp_path / str(refine_width),
+                              StereoConfig(width=160, refine_width=refine_width), lens)
 
     def grey(i):
         img = cv2.resize(cv2.imread(paths[i]), (160, 120), interpolation=cv2.INTER_AREA)
@@ -239,8 +258,7 @@ def test_depth_stage_refines_up_to_refine_width(small_drive, tmp_path):
     assert all(np.array_equal(np.isfinite(d), ok) for d in at.values())
     assert np.array_equal(at[160][ok], swept[ok])  # no refinement at the sweep's width
     assert not np.array_equal(at[240][ok], swept[ok]) and not np.array_equal(at[240][ok], at[320][ok])
-    truth = cv2.imread(str(drive / "frame-000006.depth.png"), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000
-    truth = cv2.resize(truth, (160, 120), interpolation=cv2.INTER_AREA)
+    truth = _truth_6(drive)
     err = {k: np.median(np.abs(d[ok] - truth[ok]) / truth[ok]) for k, d in [("swept", swept), *at.items()]}
     assert err[320] < 0.9 * err["swept"]  # measured: 1.97 -> 1.63 % (at 240 px: 1.93 %)
 
@@ -249,40 +267,25 @@ def test_depth_stage_sees_through_the_lens(small_drive, tmp_path):
     # Frames 2-11 of the 320x240 drive filmed through a barrel lens (SIMPLE_RADIAL, k = -0.1:
     # ~6 px at the corners): the stage's stereo undistorts them and its depth is of the pinhole
     # image, as good as from the undistorted frames; taking them for pinhole frames is not.
-    from dataclasses import asdict
-
     import cv2
 
-    from backend.depth import _sweep_frame
-    from reconstruction.depth import StereoConfig, scale_intrinsics, select_neighbours
+    from reconstruction.depth import StereoConfig
     from reconstruction.lens import Lens, to_camera
 
     drive = small_drive / "v1"
-    poses = {i: np.linalg.inv(np.loadtxt(drive / f"frame-{i:06d}.pose.txt"))[:3] for i in range(2, 12)}
     K = np.loadtxt(drive / "camera-intrinsics.txt")
     lens = Lens("SIMPLE_RADIAL", (K[0, 0], K[0, 2], K[1, 2], -0.1), 320, 240)
     pinhole = Lens("SIMPLE_RADIAL", (K[0, 0], K[0, 2], K[1, 2], 0.0), 320, 240)
     paths = {}
-    for i in poses:
+    for i in range(2, 12):
         paths[i] = str(tmp_path / f"lens-{i}.png")
         cv2.imwrite(paths[i], to_camera(cv2.imread(str(drive / f"frame-{i:06d}.color.png")), lens, cv2.INTER_CUBIC))
-    nb = select_neighbours(6, poses, 3.0, StereoConfig())
 
     def stage_depth(name: str, lens: Lens, images: dict[int, str]) -> np.ndarray:
-        cache = tmp_path / name
-        cache.mkdir()
-        job = {"idx": 6, "path": images[6], "size": [160, 120], "cache": str(cache),
-               "stereo": asdict(StereoConfig(width=160, refine=False)),
-               "lens": [lens.model, list(lens.params), 320, 240],
-               "K": scale_intrinsics(K, 0.5).tolist(), "pose": poses[6].tolist(), "near": 0.4, "far": 10.0,
-               "neighbours": nb, "neighbour_paths": [images[j] for j in nb],
-               "neighbour_poses": [poses[j].tolist() for j in nb]}
-        assert "error" not in _sweep_frame(job)
-        return np.load(cache / "raw-6.npz")["depth"]
+        return _sweep_frame_6(drive, images, tmp_path / name, StereoConfig(width=160, refine=False),
+                              [lens.model, list(lens.params), 320, 240])
 
-    truth = cv2.imread(str(drive / "frame-000006.depth.png"), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000
-    truth = cv2.resize(truth, (160, 120), interpolation=cv2.INTER_AREA)
-
+    truth = _truth_6(drive)
     u, v = np.meshgrid(np.arange(160) - 79.5, np.arange(120) - 59.5)
     outer = np.hypot(u, v) > 50  # the outer pixels, which the lens moves most
 
@@ -290,7 +293,7 @@ def test_depth_stage_sees_through_the_lens(small_drive, tmp_path):
         ok = np.isfinite(depth) & outer
         return float(np.median(np.abs(depth[ok] - truth[ok]) / truth[ok]))
 
-    original = {i: str(drive / f"frame-{i:06d}.color.png") for i in poses}
+    original = {i: str(drive / f"frame-{i:06d}.color.png") for i in range(2, 12)}
     err = {"original": error(stage_depth("original", pinhole, original)),
            "undistorted": error(stage_depth("undistorted", lens, paths)),
            "ignored": error(stage_depth("ignored", pinhole, paths))}
