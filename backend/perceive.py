@@ -12,8 +12,9 @@ camera height from its height above the floor (z = 0) when the scale is metric, 
 evidence from a posed neighbour frame warped onto it by the floor's homography and, where the
 depth stage's metric depth is known, from that depth against the floor plane's
 (:mod:`reconstruction.floor_homography`; on the demo drive they lift floor F1 from 0.50 to 0.80
-and then to 0.98), and the SfM points it saw, which decide the depth module (elevated points in
-the path).
+and then to 0.98), each pixel's 3D point (from that depth and the pose), which decides the depth
+module (what stands in the path, walls excepted), and the SfM points it saw, which decide it
+where the depth stage gave no depth.
 
 Resumable: each frame's result is kept in ``VERSION/perception/cache-KEY/`` (KEY: the config)
 as it is computed, so a killed run continues where it stopped; the store is written once, with
@@ -44,6 +45,7 @@ from perception.pipeline import PerceptionConfig
 from reconstruction.floor_homography import (
     floor_depth_evidence,
     floor_evidence,
+    floor_frame_points,
     floor_homography,
 )
 from reconstruction.frames import FrameSourceError, decode_image
@@ -167,6 +169,9 @@ def _perceive_frame(job: dict) -> dict:
             geometric = cv2.resize(geometric, (img.shape[1], img.shape[0]), interpolation=cv2.INTER_NEAREST)
             hint.floor_evidence = geometric if hint.floor_evidence is None else \
                 np.where(geometric != 0, geometric, hint.floor_evidence)
+            points = floor_frame_points(depth, np.asarray(job["depth_K"], float).reshape(3, 3),
+                                        np.asarray(job["pose"], float))
+            hint.floor_points = to_camera(points, lens)
         try:
             p = perceiver()(rgb, hint, what=str(path))
         except PerceptionError as exc:

@@ -42,6 +42,11 @@ class SceneHint:
     #: (H', W') float32 metric depth of the frame from the drive's geometry (metres, NaN unknown,
     #: any size: it is resized to the image); it replaces the backend's depth where known.
     depth_m: np.ndarray | None = None
+    #: (H', W', 3) float32 each pixel's 3D point in the floor frame below the camera (x right,
+    #: y ahead, z up from the floor; metres, NaN unknown; any size: resized to the image), from
+    #: the drive's metric depth and pose; with it the depth module counts what stands in the
+    #: path (:func:`perception.obstacles.depth_module`).
+    floor_points: np.ndarray | None = None
 
 
 class DepthBackend(Protocol):

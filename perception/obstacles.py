@@ -2,10 +2,13 @@
 
 - gap: x = (top of the floor in the driving path − fused VP row) / image height (per path
   column, see :func:`gap_feature`); the paper's linear SVM boundary −4.431 + 23.518·x = 0
-  (obstacle when x > 0.188).
+  (obstacle when x > 0.188). Inside a drive, with the drive's metric depth, the floor in front
+  ends under the nearest thing standing in each path column, walls excepted, and the boundary
+  is the floor row at the lookahead (:func:`gap_from_points`).
 - dispersion: x = log10 Var(d) of the fused VPs of the multi-scale pyramid (Eq. 3); the paper's
   boundary 0.6624·x − 1 = 0 (obstacle when Var(d) > 10^1.51 ≈ 32 px², in a 640-px-wide frame).
-- depth (inside a drive, with reconstructed points: elevated points in the path decide; else):
+- depth (inside a drive, with the drive's metric depth: what stands in the path, walls excepted,
+  decides; with only the reconstructed points: elevated points in the path; else):
   the candidate masks are the segments that are not floor, minus those wholly above the
   horizon (ceiling, upper walls, pictures for a low camera) and those without depth; candidates
   nearer than the candidates' median depth are "in front". One of them is an obstacle in the
@@ -20,6 +23,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from perception.walls import WallConfig, wall_points
 
 
 @dataclass(frozen=True)
@@ -64,6 +69,20 @@ class ObstacleConfig:
     point_min_height: float = 0.2
     point_max_height: float = 4.0
     points_needed: int = 20
+    #: With the drive's metric depth (a 3D point per pixel) instead: an obstacle when the
+    #: pixels in the path, within the lookahead and between those heights, that lie on no wall
+    #: (:mod:`perception.walls`) cover at least this share of the image (stereo's stray pixels
+    #: at a wall's foot cover ~0.1 %); a segment holding at least ``min_segment_share`` of them
+    #: is an obstacle mask.
+    min_path_share: float = 0.002
+    min_segment_share: float = 0.1
+    walls: WallConfig = WallConfig()
+    #: Inside a drive a path column holding fewer standing pixels than this is free for the
+    #: gap (:func:`gap_from_points`; a few are stereo's strays at a wall's foot), and the gap
+    #: is the one this share of the path's columns exceed (a chair's or a frame's legs block
+    #: few columns; single images: a quarter, :func:`gap_feature`).
+    gap_min_pixels: int = 6
+    gap_points_share: float = 0.1
 
 
 @dataclass
@@ -108,7 +127,8 @@ def fuse(gap: bool, dispersion: bool, depth: bool) -> bool:
 
 
 def depth_module(masks: np.ndarray, floor_id: int, depth: np.ndarray, horizon_v: float, focal_px: float,
-                 cfg: ObstacleConfig, height_unit: float | None = 1.0, points: np.ndarray | None = None
+                 cfg: ObstacleConfig, height_unit: float | None = 1.0, points: np.ndarray | None = None,
+                 floor_points: np.ndarray | None = None, standing: np.ndarray | None = None
                  ) -> tuple[bool, list[dict], int, float | None]:
     """The depth module on the partition ``masks`` (H, W) whose floor is ``floor_id``.
 
@@ -120,9 +140,18 @@ def depth_module(masks: np.ndarray, floor_id: int, depth: np.ndarray, horizon_v:
         points: (N, 4) reconstructed points seen in this image: u, v (pixels of ``masks``),
             depth along the optical axis and height above the floor, both in camera heights;
             with enough of them they decide (see ``ObstacleConfig.min_points``).
+        floor_points: (H, W, 3) each pixel's 3D point in the floor frame below the camera (x
+            right, y ahead, z up; metres, NaN unknown; :mod:`perception.walls`); with it and a
+            metric ``height_unit`` it decides (see ``ObstacleConfig.min_path_share``).
+        standing: :func:`standing_in_path` of ``floor_points``, when the caller has it.
     Returns:
-        verdict, obstacles in the path (nearest first), number of candidates, median depth.
+        verdict, obstacles in the path (nearest first), number of candidates (with
+        ``floor_points``: pixels counted), median depth.
     """
+    if floor_points is not None and height_unit is not None:
+        if standing is None:
+            standing = standing_in_path(floor_points, 1.0 / height_unit, cfg)
+        return _dense_verdict(masks, floor_id, floor_points, standing, 1.0 / height_unit, cfg)
     if points is not None and len(points) >= cfg.points_needed:
         return _points_verdict(masks, floor_id, points, cfg)
     h, w = masks.shape
@@ -164,6 +193,61 @@ def depth_module(masks: np.ndarray, floor_id: int, depth: np.ndarray, horizon_v:
                           "height": float(height)})
     found.sort(key=lambda o: o["depth"])
     return bool(found), found, len(candidates), threshold
+
+
+def standing_in_path(floor_points: np.ndarray, camera_height: float, cfg: ObstacleConfig) -> np.ndarray:
+    """(H, W) bool: the pixels whose 3D points (``floor_points`` (H, W, 3), floor frame below a
+    camera ``camera_height`` metres up; see :mod:`perception.walls`) stand in the driving path:
+    in its columns, ahead within the lookahead, between the point heights, and on no wall."""
+    h, w = floor_points.shape[:2]
+    y, z = floor_points[..., 1], floor_points[..., 2]
+    cols = np.zeros((h, w), bool)
+    cols[:, int(cfg.path_band[0] * w): int(np.ceil(cfg.path_band[1] * w))] = True
+    with np.errstate(invalid="ignore"):
+        standing = cols & (y > 0) & (y <= cfg.lookahead * camera_height) & \
+            (z >= cfg.point_min_height * camera_height) & (z <= cfg.point_max_height * camera_height)
+    return standing & ~wall_points(floor_points.reshape(-1, 3), cfg.walls).reshape(h, w)
+
+
+def gap_from_points(standing: np.ndarray, ahead_m: np.ndarray, camera_height: float, focal_px: float,
+                    cfg: ObstacleConfig) -> tuple[float, LinearBoundary]:
+    """The gap feature inside a drive, and its boundary: the floor in front ends, in each path
+    column, under the nearest thing standing there (the row where the floor ``ahead_m`` metres
+    ahead meets the image: ``focal_px`` · ``camera_height`` / ``ahead_m`` below the horizon,
+    the forward VP's row), so an overhang (a desk's top, a chair's seat) ends it at its
+    footprint, and a wall does not end it at all; a column holding fewer than
+    ``gap_min_pixels`` of the ``standing`` (H, W) pixels (:func:`standing_in_path`) is free
+    (gap 0). The feature is the gap that ``gap_points_share`` of the path's columns exceed; the
+    boundary is the floor row at the lookahead (the paper's boundary is its own camera's: for a
+    camera 0.3 m up it would call only what stands within ~1.7 m an obstacle).
+    """
+    h, w = standing.shape
+    sl = slice(int(cfg.path_band[0] * w), int(np.ceil(cfg.path_band[1] * w)))
+    cols, near = standing[:, sl], np.where(standing, ahead_m, np.inf)[:, sl]
+    blocked = cols.sum(axis=0) >= cfg.gap_min_pixels
+    gaps = np.where(blocked, focal_px * camera_height / np.where(blocked, near.min(axis=0), 1.0) / h, 0.0)
+    threshold = focal_px / (cfg.lookahead * h)
+    return float(np.quantile(gaps, 1.0 - cfg.gap_points_share)), LinearBoundary(1.0, -threshold,
+                                                                               "the lookahead's floor row")
+
+
+def _dense_verdict(masks: np.ndarray, floor_id: int, floor_points: np.ndarray, standing: np.ndarray,
+                   camera_height: float, cfg: ObstacleConfig) -> tuple[bool, list[dict], int, float | None]:
+    """The depth module from a 3D point per pixel: what stands in the path (``standing``). The
+    segments holding enough of it (the floor's excepted) are the obstacle masks, nearest first."""
+    h, w = masks.shape
+    y, z = floor_points[..., 1], floor_points[..., 2]
+    hits = standing
+    count = int(hits.sum())
+    found = []
+    ids, per = np.unique(masks[hits], return_counts=True)
+    for seg, n in zip(ids.tolist(), per.tolist()):
+        if seg != floor_id and n >= cfg.min_segment_share * count:
+            sel = hits & (masks == seg)
+            found.append({"segment": int(seg), "depth": float(y[sel].min() / camera_height), "path_pixels": int(n),
+                          "height": float(z[sel].max() / camera_height)})
+    found.sort(key=lambda o: o["depth"])
+    return count >= cfg.min_path_share * h * w, found, count, None
 
 
 def _points_verdict(masks: np.ndarray, floor_id: int, points: np.ndarray, cfg: ObstacleConfig

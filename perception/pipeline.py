@@ -19,10 +19,28 @@ from perception.depth import Depth, DepthBackend, SceneHint
 from perception.floor import Floor, FloorConfig, detect_floor
 from perception.image import PerceptionError, check_rgb, resize_to_width
 from perception.labels import Label
-from perception.obstacles import ObstacleConfig, Verdicts, depth_module, fuse, gap_feature
+from perception.obstacles import (
+    ObstacleConfig,
+    Verdicts,
+    depth_module,
+    fuse,
+    gap_feature,
+    gap_from_points,
+    standing_in_path,
+)
 from perception.segmentation import Segmenter
-from perception.vanishing import (PYRAMID_SCALES, EdgeVp, EdgeVpConfig, PyramidConfig, degrade, depth_vp, edge_vp,
-                                  fuse_vps, pairwise_distance_variance, pyramid_region)
+from perception.vanishing import (
+    PYRAMID_SCALES,
+    EdgeVp,
+    EdgeVpConfig,
+    PyramidConfig,
+    degrade,
+    depth_vp,
+    edge_vp,
+    fuse_vps,
+    pairwise_distance_variance,
+    pyramid_region,
+)
 
 
 @dataclass(frozen=True)
@@ -172,7 +190,6 @@ class Perceiver:
         var_d = pairwise_distance_variance(pyramid_vps, w)
         lap("pyramid")
         oc = cfg.obstacles
-        gap_x = gap_feature(floor.mask, float(fused[1]), oc.path_band)
         disp_x = float(np.log10(max(var_d, 1e-6)))
         # Camera heights per depth unit, for the depth module's height test (None: unknown scale).
         h_cam = hint.camera_height_m
@@ -181,9 +198,18 @@ class Perceiver:
         if hint.points is not None:
             points = np.asarray(hint.points, float).copy()
             points[:, :2] /= scale
+        floor_points = standing = None
+        gap_boundary = oc.gap
+        if hint.floor_points is not None and depth.metric and h_cam:
+            # Inside a drive the 3D points say where the free floor ends (walls excepted).
+            floor_points = cv2.resize(hint.floor_points.astype(np.float32), (w, h), interpolation=cv2.INTER_NEAREST)
+            standing = standing_in_path(floor_points, h_cam, oc)
+            gap_x, gap_boundary = gap_from_points(standing, floor_points[..., 1], h_cam, scene.focal_px, oc)
+        else:
+            gap_x = gap_feature(floor.mask, float(fused[1]), oc.path_band)
         d_verdict, in_path, n_cand, median = depth_module(floor.masks, floor.floor_id, depth.depth, horizon,
-                                                        scene.focal_px, oc, unit, points)
-        g, dsp = oc.gap.decide(gap_x), oc.dispersion.decide(disp_x)
+                                                        scene.focal_px, oc, unit, points, floor_points, standing)
+        g, dsp = gap_boundary.decide(gap_x), oc.dispersion.decide(disp_x)
         verdicts = Verdicts(gap_x, g, disp_x, dsp, d_verdict, fuse(g, dsp, d_verdict), in_path, n_cand, median)
         labels = np.full((h, w), Label.OTHER, np.uint8)
         labels[floor.mask] = Label.FLOOR

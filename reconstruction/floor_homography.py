@@ -9,7 +9,8 @@ pixels carry no evidence (any surface matches itself there).
 
 With a metric depth map (the depth stage's stereo), the depth the floor plane would have at each
 pixel says the same more directly: a pixel as far as the floor there is floor-consistent, one
-clearly nearer sees something standing on the floor (a wall, an obstacle).
+clearly nearer sees something standing on the floor (a wall, an obstacle); and each pixel's 3D
+point in a frame on the floor below the camera tells how far ahead and how high it is.
 """
 
 from __future__ import annotations
@@ -94,3 +95,29 @@ def floor_depth_evidence(depth: np.ndarray, K: np.ndarray, cam_from_world: np.nd
     evidence = np.where(ratio >= 1 - tolerance, 1.0, evidence)
     known = np.isfinite(ratio) & (depth > 0) & (ratio <= 1 + tolerance) & (height > 0)
     return np.where(known, evidence, 0).astype(np.float32)
+
+
+def floor_frame_points(depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray) -> np.ndarray:
+    """(H, W, 3) float32: each pixel's 3D point in the floor frame below the camera: origin on the
+    floor (z = 0) under the camera centre, y ahead (the optical axis's horizontal direction), x to
+    the right, z up; metres, NaN where the depth is unknown (or the camera looks straight down).
+
+    Args:
+        depth: (H, W) metres along the optical axis, NaN or <= 0 unknown.
+        K: (3, 3) intrinsics of the depth map's pixels (pixel centres at +0.5).
+        cam_from_world: (3, 4) pose in the Z-up metric world, floor at z = 0.
+    """
+    h, w = depth.shape
+    R = cam_from_world[:, :3]
+    centre = camera_centers(cam_from_world[None])[0]
+    ahead = np.array([R[2, 0], R[2, 1], 0.0])
+    if np.linalg.norm(ahead) < 1e-6:
+        return np.full((h, w, 3), np.nan, np.float32)
+    ahead /= np.linalg.norm(ahead)
+    axes = np.stack([np.cross(ahead, [0.0, 0.0, 1.0]), ahead, [0.0, 0.0, 1.0]])  # rows: x, y, z
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64) + 0.5, np.arange(h, dtype=np.float64) + 0.5)
+    rays = np.linalg.inv(K) @ np.stack([u.ravel(), v.ravel(), np.ones(u.size)])  # z = 1
+    d = np.where(depth > 0, depth, np.nan).ravel()
+    world = R.T @ (rays * d - cam_from_world[:, 3:4])
+    local = axes @ (world - np.array([centre[0], centre[1], 0.0])[:, None])
+    return local.T.reshape(h, w, 3).astype(np.float32)

@@ -72,7 +72,7 @@ def _remap(image: np.ndarray, lens: Lens, to_pinhole: bool, interpolation: int) 
     if abs(w / h - lens.width / lens.height) > 0.02:
         raise ValueError(f"a {w}x{h} image is not of the calibrated {lens.width}x{lens.height} camera's aspect")
     m = _map(lens, (w, h), to_pinhole)
-    border = np.nan if image.dtype.kind == "f" else 0
+    border = (np.nan,) * 4 if image.dtype.kind == "f" else 0
     return cv2.remap(image, m[..., 0], m[..., 1], interpolation, borderMode=cv2.BORDER_CONSTANT,
                      borderValue=border)
 

@@ -8,7 +8,15 @@ import itertools
 import numpy as np
 import pytest
 
-from perception.obstacles import LinearBoundary, ObstacleConfig, depth_module, fuse, gap_feature
+from perception.obstacles import (
+    LinearBoundary,
+    ObstacleConfig,
+    depth_module,
+    fuse,
+    gap_feature,
+    gap_from_points,
+    standing_in_path,
+)
 
 
 def test_fusion_truth_table():
@@ -88,3 +96,78 @@ def test_inside_a_drive_elevated_points_in_the_path_decide():
     # Too few points in the frame: the masks' median depth decides, as for a single image.
     masks_box, depth_box = _scene(with_box=True)
     assert depth_module(masks_box, 0, depth_box, 40.0, 100.0, cfg, 1.0, up[:5])[0]
+
+
+def _cast(h: int, w: int, f: float, boxes: list[tuple[float, ...]], wall_y: float | None,
+          noise: float = 0.0) -> np.ndarray:
+    """(H, W, 3) floor-frame points (x right, y ahead, z up; metres) that a level camera 0.3 m up
+    at the origin, looking along +y, sees of a floor, an optional wall across at ``wall_y`` and
+    boxes (x0, x1, y0, y1, top[, bottom: 0]); relative depth ``noise`` (Gaussian, seeded)."""
+    v, u = np.indices((h, w), dtype=np.float64)
+    ray = np.stack([(u + 0.5 - w / 2) / f, np.ones((h, w)), -(v + 0.5 - h / 2) / f], -1)
+    origin = np.array([0.0, 0.0, 0.3])
+    best = np.full((h, w), np.inf)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        best = np.where(ray[..., 2] < 0, -0.3 / ray[..., 2], best)
+        if wall_y is not None:
+            best = np.minimum(best, wall_y / ray[..., 1])
+        for x0, x1, y0, y1, top, *bottom in boxes:
+            lo, hi = np.array([x0, y0, bottom[0] if bottom else 0.0]), np.array([x1, y1, top])
+            t0, t1 = (lo - origin) / ray, (hi - origin) / ray
+            near, far = np.minimum(t0, t1).max(-1), np.maximum(t0, t1).min(-1)
+            best = np.where((near <= far) & (near > 0) & (near < best), near, best)
+    best = best * (1 + noise * np.random.default_rng(0).standard_normal((h, w)))
+    return (origin + best[..., None] * ray).astype(np.float32)
+
+
+def test_inside_a_drive_what_stands_in_the_path_is_an_obstacle_and_a_wall_is_not():
+    h, w, f = 120, 160, 120.0
+    masks = np.zeros((h, w), np.int32)
+    masks[:, 40:120] = 1  # a segment over the middle of the image; 0 is the floor
+    cfg = ObstacleConfig()
+
+    def verdict(points):
+        return depth_module(masks, 0, np.full((h, w), np.nan), h / 2, f, cfg, 1 / 0.3, floor_points=points)
+
+    # A long wall 2 m ahead fills the path up to 1 m (a 0.3 m camera sees no higher): no obstacle,
+    # even with stereo's 1 % noise.
+    wall = _cast(h, w, f, [], 2.0, noise=0.01)
+    assert (np.abs(wall[..., 1] - 2.0) < 0.1).mean() > 0.3
+    found, obstacles, counted, _ = verdict(wall)
+    assert not found and counted < cfg.min_path_share * h * w
+    # A box 0.5 m wide in front of that wall is one, and its segment the obstacle mask.
+    found, obstacles, counted, _ = verdict(_cast(h, w, f, [(-0.25, 0.25, 1.5, 1.8, 0.4)], 2.0, noise=0.01))
+    assert found and counted > 0.02 * h * w
+    assert obstacles[0]["segment"] == 1 and obstacles[0]["depth"] == pytest.approx(1.5 / 0.3, rel=0.05)
+    # The same box beside the path, or beyond the lookahead (3 m for this camera), is not.
+    assert not verdict(_cast(h, w, f, [(1.2, 1.7, 1.5, 1.8, 0.4)], 2.0))[0]
+    assert not verdict(_cast(h, w, f, [(-0.25, 0.25, 3.5, 3.8, 0.4)], None))[0]
+    # Without a metric scale the points are not used (the masks' rule stands; no depth: no candidate).
+    assert depth_module(masks, 0, np.full((h, w), np.nan), h / 2, f, cfg, None,
+                        floor_points=wall)[2] == 0
+
+
+def test_inside_a_drive_the_gap_ends_at_the_footprint_of_what_stands_in_the_path():
+    h, w, f = 120, 160, 120.0
+    cfg = ObstacleConfig()
+
+    def gap(boxes, wall_y=None):
+        pts = _cast(h, w, f, boxes, wall_y, noise=0.005)
+        x, boundary = gap_from_points(standing_in_path(pts, 0.3, cfg), pts[..., 1], 0.3, f, cfg)
+        return x, boundary.decide(x)
+
+    # The boundary is the floor row 3 m ahead (the lookahead): 120 px * 0.3 m / 3 m below the horizon.
+    assert gap([])[1] is False and gap([], 2.0) == (0.0, False)  # a wall ahead does not end the free floor
+    x, found = gap([(-0.25, 0.25, 2.0, 2.3, 0.4)], 4.0)
+    assert found and x == pytest.approx(f * 0.3 / 2.0 / h, rel=0.05)  # the box's footprint row
+    assert not gap([(-0.25, 0.25, 3.4, 3.7, 0.4)])[1]  # beyond the lookahead
+    # A chair: a seat 0.45 m up on thin legs, and its back. The floor runs on under the seat and
+    # between the legs (the paper's feature, the floor mask's top, sees no gap), yet it ends at
+    # the chair's front legs.
+    chair = [(-0.22, 0.22, 2.0, 2.4, 0.47, 0.42), (-0.22, 0.22, 2.37, 2.4, 0.9, 0.47),
+             (-0.22, -0.19, 2.0, 2.03, 0.42), (0.19, 0.22, 2.0, 2.03, 0.42)]
+    x, found = gap(chair)
+    assert found and x == pytest.approx(f * 0.3 / 2.0 / h, rel=0.05)
+    with np.errstate(invalid="ignore"):
+        floor = _cast(h, w, f, chair, None)[..., 2] < 0.01
+    assert gap_feature(floor, h / 2, cfg.path_band) < cfg.gap.threshold

@@ -1,0 +1,35 @@
+"""Walls in a frame's 3D points: long gapless vertical planes, not the objects before them."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from perception.walls import WallConfig, wall_points
+
+
+def _face(x: tuple[float, float], y: tuple[float, float], top: float, step: float = 0.02) -> np.ndarray:
+    """Points on a vertical face from (x0, y0) to (x1, y1), from the floor up to ``top`` (metres)."""
+    t = np.arange(0, 1, step / np.hypot(x[1] - x[0], y[1] - y[0]))
+    z = np.arange(0.0, top, step)
+    tt, zz = np.meshgrid(t, z)
+    return np.c_[(x[0] + tt * (x[1] - x[0])).ravel(), (y[0] + tt * (y[1] - y[0])).ravel(), zz.ravel()]
+
+
+def test_a_long_wall_is_a_wall_and_what_stands_before_it_is_not():
+    rng = np.random.default_rng(1)
+    wall = _face((-2.0, 2.0), (3.0, 3.2), 1.0)  # 4 m long, seen up to 1 m, a little oblique
+    box = _face((-0.3, 0.3), (2.0, 2.0), 0.5)  # a box's face 1 m before it
+    shelf = _face((0.8, 2.0), (1.0, 1.0), 1.5)  # a 1.2 m shelf: shorter than a wall
+    floor = np.c_[rng.uniform(-2, 2, (500, 2)), np.zeros(500)]
+    pts = np.vstack([wall, box, shelf, floor])
+    pts[:, :2] += rng.normal(0, 0.01, (len(pts), 2))  # 1 cm of stereo noise
+    pts = np.vstack([pts, np.full((5, 3), np.nan)])
+    on = wall_points(pts)
+    n1, n2, n3 = len(wall), len(wall) + len(box), len(wall) + len(box) + len(shelf)
+    assert on[:n1][wall[:, 2] > 0.06].mean() > 0.95  # the floor band is never wall
+    assert not on[n1:n2].any() and not on[n2:n3].any() and not on[n3:].any()
+    # A wall broken by a doorway wider than the largest gap is two stretches, each too short.
+    door = np.vstack([_face((-1.2, 0.0), (3.0, 3.0), 1.0), _face((0.5, 1.7), (3.0, 3.0), 1.0)])
+    assert not wall_points(door).any()
+    assert wall_points(door, WallConfig(max_gap_m=0.6)).mean() > 0.9
+    assert np.array_equal(wall_points(pts), on)  # seeded: the same points, the same walls
