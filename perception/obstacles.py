@@ -237,13 +237,12 @@ def _dense_verdict(masks: np.ndarray, floor_id: int, floor_points: np.ndarray, s
     segments holding enough of it (the floor's excepted) are the obstacle masks, nearest first."""
     h, w = masks.shape
     y, z = floor_points[..., 1], floor_points[..., 2]
-    hits = standing
-    count = int(hits.sum())
+    count = int(standing.sum())
     found = []
-    ids, per = np.unique(masks[hits], return_counts=True)
+    ids, per = np.unique(masks[standing], return_counts=True)
     for seg, n in zip(ids.tolist(), per.tolist()):
         if seg != floor_id and n >= cfg.min_segment_share * count:
-            sel = hits & (masks == seg)
+            sel = standing & (masks == seg)
             found.append({"segment": int(seg), "depth": float(y[sel].min() / camera_height), "path_pixels": int(n),
                           "height": float(z[sel].max() / camera_height)})
     found.sort(key=lambda o: o["depth"])

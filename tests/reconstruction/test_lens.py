@@ -67,6 +67,8 @@ def test_unseen_pixels_are_unknown_and_a_wrong_aspect_is_refused():
     assert np.isnan(depth[0, 0]) and depth[120, 160] == 2.0
     rgb = to_pinhole(np.full((240, 320, 3), 200, np.uint8), lens)
     assert rgb[0, 0].tolist() == [0, 0, 0] and rgb[120, 160].tolist() == [200, 200, 200]
+    points = to_pinhole(np.ones((240, 320, 3), np.float32), lens, cv2.INTER_NEAREST)  # a 3D point per pixel
+    assert np.isnan(points[0, 0]).all() and (points[120, 160] == 1).all()
     with pytest.raises(ValueError, match="aspect"):
         to_pinhole(np.zeros((100, 100), np.float32), lens)
 
