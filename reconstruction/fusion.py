@@ -303,8 +303,9 @@ def long_vertical_planes(positions: np.ndarray, normals: np.ndarray, candidates:
     ``wall_plane_tol_m`` of a vertical plane and facing along its normal, in a stretch of it at
     least ``wall_plane_min_length_m`` long with no horizontal gap over ``wall_plane_gap_m``
     that rises to ``wall_plane_min_top_m``. Planes are found one after the other by open3d's
-    RANSAC on a sample of the candidates (open3d's random generator is seeded with ``seed``:
-    the same surface gives the same planes)."""
+    RANSAC on a sample of the candidates (open3d's random generator is seeded with ``seed`` and
+    the sample is drawn from the candidates in the order of their positions: the same surface
+    gives the same planes, whatever the order of its points)."""
     import open3d as o3d
 
     z = positions[:, 2]
@@ -312,6 +313,7 @@ def long_vertical_planes(positions: np.ndarray, normals: np.ndarray, candidates:
     out = np.zeros(len(positions), bool)
     if len(cand) < 100:
         return out
+    cand = cand[np.lexsort(positions[cand].T[::-1])]  # TSDF extraction orders vertices by thread
     rng = np.random.default_rng(seed)
     o3d.utility.random.seed(seed)
     pool = rng.choice(cand, min(sample, len(cand)), replace=False)
