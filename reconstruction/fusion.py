@@ -30,6 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from perception.labels import Label
+from perception.walls import WallConfig, wall_points
 
 #: The labels a fused map keeps; everything else becomes OTHER (a picture is part of its wall).
 MAP_LABELS = (Label.OTHER, Label.FLOOR, Label.WALL, Label.OBSTACLE)
@@ -226,12 +227,11 @@ class StructureConfig:
     ceiling_min_z_m: float = 1.5  #: ... and lies above this
     ceiling_band_m: float = 0.15  #: surface this near below its cell's ceiling is not a wall's
     obstacle_max_z_m: float = 2.0  #: what stands on the floor below this is an obstacle
-    #: A vertical plane whose surface runs this far without a gap (``wall_plane_gap_m``) is a
-    #: wall whatever height it was seen to (None: no plane rule); objects are shorter.
-    wall_plane_min_length_m: float | None = 1.5
-    wall_plane_gap_m: float = 0.15
-    wall_plane_tol_m: float = 0.03  #: distance of a wall plane's points from it
-    wall_plane_min_top_m: float = 1.2  #: ... and the stretch rises at least this high (boxes do not)
+    #: A long vertical plane is a wall whatever height it was seen to (:mod:`perception.walls`;
+    #: None: no plane rule): 1.5 m without a gap over 15 cm, within 3 cm of the plane (a fused
+    #: surface is smooth), rising to 1.2 m (boxes and low cabinets do not).
+    walls: WallConfig | None = WallConfig(tolerance_m=0.03, min_height_m=0.03, max_height_m=100.0, min_top_m=1.2,
+                                          lines=24, hypotheses=1000)
     rule_confidence: float = 0.6  #: confidence of a label given by these rules alone
 
 
@@ -244,7 +244,7 @@ def refine_labels(positions: np.ndarray, normals: np.ndarray, fused: LabelFusion
     z = 0 (what lies within ``floor_band_m`` above and ``floor_below_m`` below it, or is voted
     floor below ``floor_vote_band_m``); walls face sideways where the surface above the same
     floor cell reaches wall height (not counting what lies near that cell's ceiling), or lie on
-    a long vertical plane (:func:`long_vertical_planes`: a low camera rarely sees a wall's top); the
+    a long vertical plane (:func:`perception.walls.wall_points`: a low camera rarely sees a wall's top); the
     ceiling faces down from above; anything else standing below ``obstacle_max_z_m`` is an
     obstacle (a picture on a wall is part of the wall). Walls take precedence, then the floor,
     the ceiling, perception's obstacle votes, and what stands on the floor. Confidence: the final
@@ -280,8 +280,8 @@ def refine_labels(positions: np.ndarray, normals: np.ndarray, fused: LabelFusion
     top = np.full(cells, -np.inf)
     np.maximum.at(top, col[below], z[below])
     wall = side & (top[col] >= cfg.wall_min_top_m)
-    if cfg.wall_plane_min_length_m is not None:
-        wall |= long_vertical_planes(positions, normals, side, cfg)
+    if cfg.walls is not None:
+        wall |= side & wall_points(np.where(side[:, None], positions, np.nan), cfg.walls, normals=normals)
     perceived_obstacle = labels == Label.OBSTACLE
     perceived_floor = (labels == Label.FLOOR) & (np.abs(z) <= cfg.floor_vote_band_m)  # noisy far floor
     labels[:] = Label.OTHER
@@ -293,57 +293,6 @@ def refine_labels(positions: np.ndarray, normals: np.ndarray, fused: LabelFusion
     share = _vote_share(fused, labels)
     confidence = np.where(by_rule, np.maximum(share, cfg.rule_confidence), share).astype(np.float32)
     return LabelFusion(labels, confidence, fused.frame_ptr, fused.frame_idx, fused.votes)
-
-
-def long_vertical_planes(positions: np.ndarray, normals: np.ndarray, candidates: np.ndarray,
-                         cfg: StructureConfig = StructureConfig(), max_planes: int = 24, sample: int = 80000,
-                         seed: int = 0) -> np.ndarray:
-    """(N,) bool: the ``candidates`` (N,) bool among the points of the (N, 3) surface (normals
-    (N, 3); world frame, metres, floor at z = 0) that lie on long vertical planes: within
-    ``wall_plane_tol_m`` of a vertical plane and facing along its normal, in a stretch of it at
-    least ``wall_plane_min_length_m`` long with no horizontal gap over ``wall_plane_gap_m``
-    that rises to ``wall_plane_min_top_m``. Planes are found one after the other by open3d's
-    RANSAC on a sample of the candidates (open3d's random generator is seeded with ``seed`` and
-    the sample is drawn from the candidates in the order of their positions: the same surface
-    gives the same planes, whatever the order of its points)."""
-    import open3d as o3d
-
-    z = positions[:, 2]
-    cand = np.flatnonzero(candidates & np.isfinite(positions).all(axis=1))
-    out = np.zeros(len(positions), bool)
-    if len(cand) < 100:
-        return out
-    cand = cand[np.lexsort(positions[cand].T[::-1])]  # TSDF extraction orders vertices by thread
-    rng = np.random.default_rng(seed)
-    o3d.utility.random.seed(seed)
-    pool = rng.choice(cand, min(sample, len(cand)), replace=False)
-    min_inliers = max(50, int(0.005 * len(pool)))
-    for _ in range(max_planes):
-        if len(pool) < min_inliers:
-            break
-        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(positions[pool]))
-        plane, inliers = pcd.segment_plane(cfg.wall_plane_tol_m, 3, 200)
-        if len(inliers) < min_inliers:
-            break
-        n = np.asarray(plane[:3]) / np.linalg.norm(plane[:3])
-        d = plane[3] / np.linalg.norm(plane[:3])
-        pool = np.delete(pool, inliers)
-        if abs(n[2]) > 0.2:  # not vertical
-            continue
-        along = np.array([-n[1], n[0], 0.0]) / np.hypot(n[0], n[1])
-        # Every candidate on this plane and facing along it, then its long gapless stretches.
-        on = cand[(np.abs(positions[cand] @ n + d) <= cfg.wall_plane_tol_m) & (np.abs(normals[cand] @ n) > 0.8)]
-        if not len(on):
-            continue
-        t = positions[on] @ along
-        order = np.argsort(t)
-        ts = t[order]
-        breaks = np.flatnonzero(np.diff(ts) > cfg.wall_plane_gap_m)
-        for a, b in zip(np.r_[0, breaks + 1], np.r_[breaks, len(ts) - 1]):
-            run = on[order[a:b + 1]]
-            if ts[b] - ts[a] >= cfg.wall_plane_min_length_m and z[run].max() >= cfg.wall_plane_min_top_m:
-                out[run] = True
-    return out
 
 
 def _vote_share(fused: LabelFusion, labels: np.ndarray) -> np.ndarray:

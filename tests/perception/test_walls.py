@@ -33,3 +33,22 @@ def test_a_long_wall_is_a_wall_and_what_stands_before_it_is_not():
     assert not wall_points(door).any()
     assert wall_points(door, WallConfig(max_gap_m=0.6)).mean() > 0.9
     assert np.array_equal(wall_points(pts), on)  # seeded: the same points, the same walls
+
+
+def test_the_walls_do_not_depend_on_the_order_of_the_points():
+    # A TSDF mesh lists its vertices in the order its threads extracted them: the same map twice
+    # must get the same walls. Two noisy walls and a box face, more candidates than the sample,
+    # with normals (a map's) and the fused map's settings.
+    rng = np.random.default_rng(3)
+    parts = [_face((0.0, 4.0), (2.0, 2.0), 1.3, 0.01), _face((0.0, 0.0), (0.0, 4.0), 1.3, 0.01),
+             _face((1.0, 1.6), (1.0, 1.0), 0.6, 0.01)]
+    normals = np.vstack([np.tile(n, (len(p), 1)) for p, n in zip(parts, ([0, -1, 0], [1, 0, 0], [0, -1, 0]))])
+    pts = np.vstack(parts) + rng.normal(0, 0.02, (sum(map(len, parts)), 3))
+    cfg = WallConfig(tolerance_m=0.03, min_height_m=0.03, min_top_m=1.2, lines=24, hypotheses=1000)
+    on = wall_points(pts, cfg, normals=normals)
+    walls, box = slice(0, len(parts[0]) + len(parts[1])), slice(-len(parts[2]), None)
+    assert on[walls][pts[walls, 2] > 0.03].mean() > 0.9 and not on[box].any()
+    perm = rng.permutation(len(pts))
+    assert np.array_equal(wall_points(pts[perm], cfg, normals=normals[perm]), on[perm])
+    # Points that face across the plane (a wall's edge, a box side in line with it) are not on it.
+    assert not wall_points(pts, cfg, normals=np.tile([0.0, 0.0, 1.0], (len(pts), 1))).any()

@@ -16,7 +16,6 @@ from reconstruction.fusion import (
     StructureConfig,
     fuse_labels,
     integrate,
-    long_vertical_planes,
     refine_labels,
     voxel_size,
 )
@@ -162,21 +161,6 @@ def test_a_long_wall_seen_only_low_is_a_wall_and_boxes_stay_obstacles():
     floor, wall, box, cabinet = _refined(parts)
     assert np.all(floor == Label.FLOOR) and np.mean(wall == Label.WALL) > 0.98
     assert np.all(box == Label.OBSTACLE) and np.all(cabinet == Label.OBSTACLE)
-    without = _refined(parts, StructureConfig(wall_plane_min_length_m=None))[1]
+    without = _refined(parts, StructureConfig(walls=None))[1]
     assert np.mean(without == Label.WALL) < 0.02  # the height rule alone: "obstacle"
 
-
-def test_the_wall_planes_do_not_depend_on_the_order_of_the_points():
-    # The TSDF's mesh lists its vertices in the order its threads extracted them: the same map
-    # twice must still get the same walls (and so the same labels). Two noisy walls and a box
-    # face, more candidates than the RANSAC sample.
-    rng = np.random.default_rng(3)
-    parts = [_grid((0, 4), (2, 2), (0.04, 1.3), (0, -1, 0), 0.01), _grid((0, 0), (0, 4), (0.04, 1.3), (1, 0, 0), 0.01),
-             _grid((1.0, 1.6), (1, 1), (0.04, 0.6), (0, -1, 0), 0.01)]
-    pos = np.vstack([p for p, _ in parts]) + rng.normal(0, 0.02, (sum(len(p) for p, _ in parts), 3))
-    nrm = np.vstack([n for _, n in parts])
-    assert len(pos) > 100_000  # the sample is 80 000 of them
-    wall = long_vertical_planes(pos, nrm, np.ones(len(pos), bool))
-    assert wall[:len(parts[0][0]) + len(parts[1][0])].mean() > 0.9 and not wall[-len(parts[2][0]):].any()
-    perm = rng.permutation(len(pos))
-    assert np.array_equal(long_vertical_planes(pos[perm], nrm[perm], np.ones(len(pos), bool)), wall[perm])
