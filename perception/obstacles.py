@@ -97,8 +97,14 @@ class Verdicts:
     fused: bool
     #: Obstacle masks in the driving path, nearest first: segment id, median depth, pixels.
     obstacles: list[dict] = field(default_factory=list)
-    candidates: int = 0  #: candidate masks of the depth module (with 3D points: points in the path)
-    median_depth: float | None = None  #: the depth module's threshold
+    #: Candidate masks of the depth module (with SfM points: points in the path; with the
+    #: drive's 3D point per pixel: pixels standing in the path).
+    candidates: int = 0
+    median_depth: float | None = None  #: the depth module's threshold (masks)
+    #: The gap boundary's feature value where it is not the configured one (inside a drive: the
+    #: lookahead's floor row), and what the depth module counted against what ("": the masks).
+    gap_threshold: float | None = None
+    depth_rule: str = ""
 
 
 def gap_feature(floor: np.ndarray, vp_v: float, band: tuple[float, float], share: float = 0.25) -> float:

@@ -148,13 +148,18 @@ class Inspector:
         lines += ["| module | feature | boundary | verdict |", "|---|---|---|---|"]
         for m in MODULES:
             r = modules.get(m, {})
-            if m == "depth":
-                v = r.get("values", {})
+            v = r.get("values", {})
+            if m == "depth" and v.get("rule"):  # counted from the drive's 3D points
+                feature = f"{v.get('candidates', 0)} counted, {len(v.get('obstacles', []))} masks"
+                bound = v["rule"]
+            elif m == "depth":
                 feature = f"{v.get('candidates', 0)} candidates, {len(v.get('obstacles', []))} in the path"
                 bound = f"median depth {v['median_depth']:.2f}" if v.get("median_depth") is not None else "3D points"
             else:
                 feature = f"{r['feature']:.3f}" if r.get("feature") is not None else "–"
-                bound = f"{b[m]['threshold']:.3f}" if m in b else "–"
+                # Inside a drive the gap's boundary is the lookahead's floor row, stored per frame.
+                threshold = v.get("threshold", b[m]["threshold"] if m in b else None)
+                bound = f"{threshold:.3f}" if threshold is not None else "–"
             lines.append(f"| {m} | {feature} | {bound} | {_verdict(r.get('verdict'))} |")
         lines.append(f"| **fused** | | | {_verdict(modules.get('fused', {}).get('verdict'))} |")
         vp = modules.get("vp", {}).get("values", {})
