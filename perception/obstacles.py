@@ -154,11 +154,12 @@ def depth_module(masks: np.ndarray, floor_id: int, depth: np.ndarray, horizon_v:
         verdict, obstacles in the path (nearest first), number of candidates (with
         ``floor_points``: pixels counted), median depth.
     """
-    if floor_points is not None and height_unit is not None:
+    basis = _basis(cfg, height_unit, points, floor_points)
+    if basis == "pixels":
         if standing is None:
             standing = standing_in_path(floor_points, 1.0 / height_unit, cfg)
         return _dense_verdict(masks, floor_id, floor_points, standing, 1.0 / height_unit, cfg)
-    if points is not None and len(points) >= cfg.points_needed:
+    if basis == "points":
         return _points_verdict(masks, floor_id, points, cfg)
     h, w = masks.shape
     n = int(masks.max()) + 1
@@ -199,6 +200,28 @@ def depth_module(masks: np.ndarray, floor_id: int, depth: np.ndarray, horizon_v:
                           "height": float(height)})
     found.sort(key=lambda o: o["depth"])
     return bool(found), found, len(candidates), threshold
+
+
+def _basis(cfg: ObstacleConfig, height_unit: float | None, points: np.ndarray | None,
+           floor_points: np.ndarray | None) -> str:
+    """What :func:`depth_module` decides on: "pixels" (a metric 3D point per pixel), "points"
+    (enough SfM points) or "masks"."""
+    if floor_points is not None and height_unit is not None:
+        return "pixels"
+    if points is not None and len(points) >= cfg.points_needed:
+        return "points"
+    return "masks"
+
+
+def depth_rule(shape: tuple[int, int], cfg: ObstacleConfig, height_unit: float | None = 1.0,
+               points: np.ndarray | None = None, floor_points: np.ndarray | None = None) -> str:
+    """What :func:`depth_module` counts against what on an (H, W) image with these inputs (its
+    arguments of the same names), for people judging a verdict; "" for the masks' rule (its
+    median depth says it)."""
+    basis = _basis(cfg, height_unit, points, floor_points)
+    if basis == "pixels":
+        return f"≥ {int(np.ceil(cfg.min_path_share * shape[0] * shape[1]))} px standing in the path, walls excepted"
+    return f"≥ {cfg.min_points} SfM point(s) in the path" if basis == "points" else ""
 
 
 def standing_in_path(floor_points: np.ndarray, camera_height: float, cfg: ObstacleConfig) -> np.ndarray:

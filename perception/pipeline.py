@@ -23,6 +23,7 @@ from perception.obstacles import (
     ObstacleConfig,
     Verdicts,
     depth_module,
+    depth_rule,
     fuse,
     gap_feature,
     gap_from_points,
@@ -210,14 +211,9 @@ class Perceiver:
         d_verdict, in_path, n_cand, median = depth_module(floor.masks, floor.floor_id, depth.depth, horizon,
                                                         scene.focal_px, oc, unit, points, floor_points, standing)
         g, dsp = gap_boundary.decide(gap_x), oc.dispersion.decide(disp_x)
-        if floor_points is not None:
-            rule = f"≥ {int(np.ceil(oc.min_path_share * h * w))} px standing in the path, walls excepted"
-        elif points is not None and len(points) >= oc.points_needed:
-            rule = f"≥ {oc.min_points} SfM point(s) in the path"
-        else:
-            rule = ""
         verdicts = Verdicts(gap_x, g, disp_x, dsp, d_verdict, fuse(g, dsp, d_verdict), in_path, n_cand, median,
-                            None if gap_boundary is oc.gap else gap_boundary.threshold, rule)
+                            None if gap_boundary is oc.gap else gap_boundary.threshold,
+                            depth_rule((h, w), oc, unit, points, floor_points))
         labels = np.full((h, w), Label.OTHER, np.uint8)
         labels[floor.mask] = Label.FLOOR
         for o in in_path:

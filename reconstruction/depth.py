@@ -131,7 +131,7 @@ def _window_stats(img: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     return mu, np.maximum(_box(img * img, k) - mu * mu, 0)
 
 
-def _rays(K: np.ndarray, h: int, w: int, dtype: type) -> np.ndarray:
+def pixel_rays(K: np.ndarray, h: int, w: int, dtype: type = np.float64) -> np.ndarray:
     """(3, h, w) rays through the pixel centres, z = 1 (camera coordinates)."""
     v, u = np.indices((h, w), dtype=dtype)
     return np.einsum("ij,jhw->ihw", np.linalg.inv(K).astype(dtype), np.stack([u + 0.5, v + 0.5, np.ones_like(u)]))
@@ -231,7 +231,7 @@ def plane_sweep(ref: np.ndarray, K: np.ndarray, ref_pose: np.ndarray, others: li
     for P in other_poses:
         R = P[:, :3] @ R_r.T  # other_from_ref
         rel.append((R, P[:, 3] - R @ t_r))
-    rays = _rays(K, h, w, np.float64)
+    rays = pixel_rays(K, h, w, np.float64)
 
     inv = np.linspace(1.0 / near, 1.0 / far, cfg.planes)  # fronto-parallel: n = z axis, d = depth
     fronto = _sweep(ref, mu_r, var_r, K, others, rel, np.array([0.0, 0.0, 1.0]), 1.0 / inv, cfg)
@@ -288,7 +288,7 @@ def refine_depth(depth: np.ndarray, K: np.ndarray, ref: np.ndarray, K_ref: np.nd
     if not known.any() or not others:
         return depth
     mu_r, var_r = _window_stats(ref, k)
-    rays = _rays(K_ref, H, W, np.float32)
+    rays = pixel_rays(K_ref, H, W, np.float32)
     inv0 = np.where(known, 1.0 / np.where(known, full, 1.0), 0.0).astype(np.float32)
     R_r, t_r = ref_pose[:, :3], ref_pose[:, 3]
     # The point at depth z on a reference pixel's ray is at A z + b in a neighbour's pixels (homogeneous).

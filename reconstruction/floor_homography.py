@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 
 from reconstruction.align import camera_centers
+from reconstruction.depth import pixel_rays
 
 
 def floor_homography(K_a: np.ndarray, cam_a_from_world: np.ndarray, K_b: np.ndarray,
@@ -115,8 +116,7 @@ def floor_frame_points(depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndar
         return np.full((h, w, 3), np.nan, np.float32)
     ahead /= np.linalg.norm(ahead)
     axes = np.stack([np.cross(ahead, [0.0, 0.0, 1.0]), ahead, [0.0, 0.0, 1.0]])  # rows: x, y, z
-    u, v = np.meshgrid(np.arange(w, dtype=np.float64) + 0.5, np.arange(h, dtype=np.float64) + 0.5)
-    rays = np.linalg.inv(K) @ np.stack([u.ravel(), v.ravel(), np.ones(u.size)])  # z = 1
+    rays = pixel_rays(K, h, w).reshape(3, -1)
     d = np.where(depth > 0, depth, np.nan).ravel()
     world = R.T @ (rays * d - cam_from_world[:, 3:4])
     local = axes @ (world - np.array([centre[0], centre[1], 0.0])[:, None])
