@@ -105,11 +105,12 @@ def detect_floor(rgb: np.ndarray, segments: Segments, depth: np.ndarray | None,
     x0, y0, x1, y1 = bottom_roi((h, w), cfg.roi_size)
     roi_counts = np.bincount(segments.labels[y0:y1, x0:x1].ravel(), minlength=segments.count)
     # Seeds cover enough of the ROI and reach its lowest quarter, as the floor in front of the
-    # robot does (an obstacle standing in the ROI rarely reaches the image's lower edge).
+    # robot does (an obstacle standing in the ROI rarely reaches the image's lower edge); with
+    # none that large (glare breaks the floor up), the ROI's largest segment that reaches it.
     at_bottom = np.zeros(segments.count, bool)
     at_bottom[segments.labels[y1 - max(1, (y1 - y0) // 4):y1, x0:x1]] = True
     big = roi_counts >= cfg.seed_cover * (x1 - x0) * (y1 - y0)
-    seeds = [int(i) for i in np.flatnonzero(big & at_bottom)] or [int(np.argmax(roi_counts))]
+    seeds = [int(i) for i in np.flatnonzero(big & at_bottom)] or [int(np.argmax(roi_counts * at_bottom))]
     # The ROI's other large segments seed too when they look like those (floor further ahead).
     near = (color[seeds] * areas[seeds, None]).sum(0) / areas[seeds].sum()
     seeds += [int(i) for i in np.flatnonzero(big & ~at_bottom)

@@ -44,6 +44,25 @@ def test_a_box_standing_in_the_roi_is_not_floor():
     assert _f1(fl.mask, truth_small) > 0.95
 
 
+def test_a_large_thing_in_the_roi_does_not_seed_when_only_small_floor_pieces_reach_the_bottom():
+    """warehouse_01_f000007: a forklift fills the ROI but for its lowest rows, where the glaring
+    floor falls apart into pieces each smaller than the seed cover; the floor is seeded there."""
+    h = w = 100
+    rgb = np.zeros((h, w, 3), np.uint8)
+    rgb[:50] = (60, 90, 160)  # wall above the horizon
+    rgb[50:] = (128, 128, 128)  # floor
+    rgb[62:94, 25:75] = (230, 120, 30)  # the forklift: rows 75-93 of the ROI (75-99, 37-62)
+    labels = np.zeros((h, w), np.int32)
+    labels[50:] = 1  # floor around the forklift
+    labels[62:94, 25:75] = 2
+    for i, x in enumerate(range(0, w, 5)):  # its lowest rows: pieces of 5 x 6 pixels (< 8 % of the ROI)
+        labels[94:, x:x + 5] = 3 + i
+    fl = detect_floor(rgb, Segments(labels), None, 50.0)
+    assert 2 not in fl.seeds
+    assert fl.mask[62:94, 25:75].mean() == 0.0
+    assert fl.mask[94:].all() and fl.mask[55:60].all()
+
+
 def test_bottom_roi_is_a_square_at_the_bottom_centre():
     assert bottom_roi((240, 320), 0.25) == (130, 180, 190, 240)
 
