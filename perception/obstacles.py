@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from perception.walls import WallConfig, wall_points
+from perception.walls import WallConfig, wall_corner, wall_points
 
 
 @dataclass(frozen=True)
@@ -77,6 +77,9 @@ class ObstacleConfig:
     min_path_share: float = 0.002
     min_segment_share: float = 0.1
     walls: WallConfig = WallConfig()
+    #: ... nor in the corner where the floor meets a wall: as high as they are near the wall,
+    #: together under this many metres (stereo's blur of the corner; :func:`perception.walls.wall_corner`).
+    wall_corner_m: float = 0.15
     #: Inside a drive a path column holding fewer standing pixels than this is free for the
     #: gap (:func:`gap_from_points`; a few are stereo's strays at a wall's foot), and the gap
     #: is the one this share of the path's columns exceed (a chair's or a frame's legs block
@@ -227,7 +230,8 @@ def depth_rule(shape: tuple[int, int], cfg: ObstacleConfig, height_unit: float |
 def standing_in_path(floor_points: np.ndarray, camera_height: float, cfg: ObstacleConfig) -> np.ndarray:
     """(H, W) bool: the pixels whose 3D points (``floor_points`` (H, W, 3), floor frame below a
     camera ``camera_height`` metres up; see :mod:`perception.walls`) stand in the driving path:
-    in its columns, ahead within the lookahead, between the point heights, and on no wall."""
+    in its columns, ahead within the lookahead, between the point heights, on no wall and not in
+    the corner at a wall's foot."""
     h, w = floor_points.shape[:2]
     y, z = floor_points[..., 1], floor_points[..., 2]
     cols = np.zeros((h, w), bool)
@@ -235,7 +239,12 @@ def standing_in_path(floor_points: np.ndarray, camera_height: float, cfg: Obstac
     with np.errstate(invalid="ignore"):
         standing = cols & (y > 0) & (y <= cfg.lookahead * camera_height) & \
             (z >= cfg.point_min_height * camera_height) & (z <= cfg.point_max_height * camera_height)
-    return standing & ~wall_points(floor_points.reshape(-1, 3), cfg.walls).reshape(h, w)
+    flat = floor_points.reshape(-1, 3)
+    wall = wall_points(flat, cfg.walls)
+    standing = standing.reshape(-1) & ~wall
+    counted = np.flatnonzero(standing)
+    standing[counted[wall_corner(flat[counted], flat[wall], cfg.wall_corner_m)]] = False
+    return standing.reshape(h, w)
 
 
 def gap_from_points(standing: np.ndarray, ahead_m: np.ndarray, camera_height: float, focal_px: float,

@@ -9,6 +9,9 @@ front of it. Lines are found one after the other by RANSAC on the points' floor 
 seeded and from the points in the order of their positions: the same points give the same
 walls, whatever their order (a TSDF mesh lists its vertices in a new order on every run).
 
+Stereo blurs the concave corner where the floor meets a wall: pixels at a wall's foot get depths
+between the two, points in front of the wall and above the floor (:func:`wall_corner`).
+
 Used on one frame's points (the floor frame below the camera: x to the right, y ahead, z up;
 :func:`reconstruction.floor_homography.floor_frame_points`) and on a fused map's vertices (the
 world: Z up, floor at z = 0). Metres.
@@ -92,4 +95,19 @@ def wall_points(points: np.ndarray, cfg: WallConfig = WallConfig(), seed: int = 
             if ts[last] - ts[first] >= cfg.min_length_m and top - z[run].min() >= cfg.min_span_m and \
                     (cfg.min_top_m is None or top >= cfg.min_top_m):
                 out[run] = True
+    return out
+
+
+def wall_corner(points: np.ndarray, walls: np.ndarray, size_m: float) -> np.ndarray:
+    """(N,) bool: which of the (N, 3) points (Z up, metres, floor at z = 0) lie in the corner
+    where the floor meets a wall: their height plus their horizontal distance to the nearest of
+    the (M, 3) ``walls`` points (:func:`wall_points`) is under ``size_m``. Nothing with no walls."""
+    out = np.zeros(len(points), bool)
+    ok = np.isfinite(points).all(axis=1)
+    if not len(walls) or not ok.any():
+        return out
+    from scipy.spatial import cKDTree
+
+    dist, _ = cKDTree(walls[:, :2]).query(points[ok, :2], distance_upper_bound=size_m)
+    out[ok] = points[ok, 2] + dist < size_m
     return out

@@ -4,6 +4,7 @@ depth module on hand-made scenes."""
 from __future__ import annotations
 
 import itertools
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -145,6 +146,28 @@ def test_inside_a_drive_what_stands_in_the_path_is_an_obstacle_and_a_wall_is_not
     # Without a metric scale the points are not used (the masks' rule stands; no depth: no candidate).
     assert depth_module(masks, 0, np.full((h, w), np.nan), h / 2, f, cfg, None,
                         floor_points=wall)[2] == 0
+
+
+def test_inside_a_drive_the_blurred_corner_at_a_walls_foot_is_not_an_obstacle():
+    h, w, f = 240, 320, 240.0
+    cfg = ObstacleConfig()
+    masks = np.zeros((h, w), np.int32)
+
+    def verdict(points, c=cfg):
+        return depth_module(masks, 0, np.full((h, w), np.nan), h / 2, f, c, 1 / 0.3, floor_points=points)
+
+    # Stereo's window blurs the floor's nearer depth into the wall's foot: the wall's points 6-7.5
+    # cm up come out 7 cm in front of it (off its plane), two rows across the path: 214 pixels.
+    pts = _cast(h, w, f, [], 2.0)
+    foot = (pts[..., 1] > 1.99) & (pts[..., 2] > 0.06) & (pts[..., 2] < 0.075)
+    pts[..., 1][foot] = 1.93
+    assert foot[:, w // 3: 2 * w // 3 + 1].sum() > cfg.min_path_share * h * w
+    assert verdict(pts, replace(cfg, wall_corner_m=0.0))[0]
+    found, _, counted, _ = verdict(pts)
+    assert not found and counted == 0
+    # A box against the wall, 0.3 m deep and high, stands out of the corner.
+    found, _, counted, _ = verdict(_cast(h, w, f, [(-0.25, 0.25, 1.7, 2.0, 0.3)], 2.0))
+    assert found and counted > 0.02 * h * w
 
 
 def test_inside_a_drive_the_gap_ends_at_the_footprint_of_what_stands_in_the_path():

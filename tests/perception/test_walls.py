@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from perception.walls import WallConfig, wall_points
+from perception.walls import WallConfig, wall_corner, wall_points
 
 
 def _face(x: tuple[float, float], y: tuple[float, float], top: float, step: float = 0.02) -> np.ndarray:
@@ -52,3 +52,11 @@ def test_the_walls_do_not_depend_on_the_order_of_the_points():
     assert np.array_equal(wall_points(pts[perm], cfg, normals=normals[perm]), on[perm])
     # Points that face across the plane (a wall's edge, a box side in line with it) are not on it.
     assert not wall_points(pts, cfg, normals=np.tile([0.0, 0.0, 1.0], (len(pts), 1))).any()
+
+
+def test_the_corner_at_a_walls_foot_is_as_high_as_it_is_near_the_wall():
+    wall = np.array([[x, 2.0, z] for x in np.arange(-1.0, 1.0, 0.02) for z in np.arange(0.06, 1.0, 0.05)])
+    pts = np.array([[0.0, 1.93, 0.07], [0.0, 1.9, 0.02], [0.0, 1.93, 0.1], [0.0, 1.7, 0.3], [0.0, 1.0, 0.05],
+                    [np.nan, 1.93, 0.07]])
+    assert wall_corner(pts, wall, 0.15).tolist() == [True, True, False, False, False, False]
+    assert not wall_corner(pts, wall[:0], 0.15).any()
