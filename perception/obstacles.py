@@ -22,6 +22,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 
 from perception.walls import WallConfig, wall_corner, wall_points
@@ -80,12 +81,15 @@ class ObstacleConfig:
     #: ... nor in the corner where the floor meets a wall: as high as they are near the wall,
     #: together under this many metres (stereo's blur of the corner; :func:`perception.walls.wall_corner`).
     wall_corner_m: float = 0.15
+    #: ... nor in a cluster (8-connected) smaller than this share of the image (10 pixels of a
+    #: 320 x 240 depth map: stereo's strays scatter; a chair's leg is a longer run).
+    min_cluster_share: float = 0.00013
     #: Inside a drive a path column holding fewer standing pixels than this is free for the
     #: gap (:func:`gap_from_points`; a few are stereo's strays at a wall's foot), and the gap
     #: is the one this share of the path's columns exceed (a chair's or a frame's legs block
-    #: few columns; single images: a quarter, :func:`gap_feature`).
+    #: few columns, a box's edge 9 %; single images: a quarter, :func:`gap_feature`).
     gap_min_pixels: int = 6
-    gap_points_share: float = 0.1
+    gap_points_share: float = 0.08
 
 
 @dataclass
@@ -231,7 +235,7 @@ def standing_in_path(floor_points: np.ndarray, camera_height: float, cfg: Obstac
     """(H, W) bool: the pixels whose 3D points (``floor_points`` (H, W, 3), floor frame below a
     camera ``camera_height`` metres up; see :mod:`perception.walls`) stand in the driving path:
     in its columns, ahead within the lookahead, between the point heights, on no wall and not in
-    the corner at a wall's foot."""
+    the corner at a wall's foot, in clusters no smaller than ``min_cluster_share``."""
     h, w = floor_points.shape[:2]
     y, z = floor_points[..., 1], floor_points[..., 2]
     cols = np.zeros((h, w), bool)
@@ -244,7 +248,9 @@ def standing_in_path(floor_points: np.ndarray, camera_height: float, cfg: Obstac
     standing = standing.reshape(-1) & ~wall
     counted = np.flatnonzero(standing)
     standing[counted[wall_corner(flat[counted], flat[wall], cfg.wall_corner_m)]] = False
-    return standing.reshape(h, w)
+    standing = standing.reshape(h, w)
+    _, cluster, stats, _ = cv2.connectedComponentsWithStats(standing.astype(np.uint8), connectivity=8)
+    return standing & (stats[:, cv2.CC_STAT_AREA] >= cfg.min_cluster_share * h * w)[cluster]
 
 
 def gap_from_points(standing: np.ndarray, ahead_m: np.ndarray, camera_height: float, focal_px: float,

@@ -170,6 +170,27 @@ def test_inside_a_drive_the_blurred_corner_at_a_walls_foot_is_not_an_obstacle():
     assert found and counted > 0.02 * h * w
 
 
+def test_inside_a_drive_scattered_stray_points_are_not_an_obstacle_and_thin_legs_are():
+    h, w, f = 240, 320, 240.0
+    cfg = ObstacleConfig()
+    masks = np.zeros((h, w), np.int32)
+
+    def verdict(points, c=cfg):
+        return depth_module(masks, 0, np.full((h, w), np.nan), h / 2, f, c, 1 / 0.3, floor_points=points)
+
+    # Stereo's strays on a wall 2 m ahead: 250 single pixels 20 cm before it, every 4th of a patch.
+    pts = _cast(h, w, f, [], 2.0)
+    rows, cols = np.meshgrid(np.arange(80, 120, 4), np.arange(110, 210, 4), indexing="ij")
+    pts[rows, cols, 1] = 1.8
+    assert verdict(pts, replace(cfg, min_cluster_share=0.0))[2] == 250
+    found, _, counted, _ = verdict(pts)
+    assert not found and counted == 0
+    # Two legs 2 cm thin (3 pixels across) 1.5 m ahead are runs of pixels: they count.
+    legs = [(-0.2, -0.18, 1.5, 1.52, 0.4), (0.18, 0.2, 1.5, 1.52, 0.4)]
+    found, _, counted, _ = verdict(_cast(h, w, f, legs, 2.0))
+    assert found and counted == verdict(_cast(h, w, f, legs, 2.0), replace(cfg, min_cluster_share=0.0))[2]
+
+
 def test_inside_a_drive_the_gap_ends_at_the_footprint_of_what_stands_in_the_path():
     h, w, f = 120, 160, 120.0
     cfg = ObstacleConfig()
