@@ -78,11 +78,12 @@ class ObstacleConfig:
     min_path_share: float = 0.002
     min_segment_share: float = 0.1
     walls: WallConfig = WallConfig()
-    #: ... nor in the corner where the floor meets a wall: as high as they are near the wall,
-    #: together under this many metres (stereo's blur of the corner; :func:`perception.walls.wall_corner`).
+    #: Points in the corner where the floor meets a wall, their height plus their distance to
+    #: the wall under this many metres, do not count either (stereo's blur of the corner:
+    #: :func:`perception.walls.wall_corner`) ...
     wall_corner_m: float = 0.15
-    #: ... nor in a cluster (8-connected) smaller than this share of the image (10 pixels of a
-    #: 320 x 240 depth map: stereo's strays scatter; a chair's leg is a longer run).
+    #: ... nor do pixels in an 8-connected cluster smaller than this share of the image (10
+    #: pixels of a 320 x 240 depth map: stereo's strays scatter; a chair's leg is a longer run).
     min_cluster_share: float = 0.00013
     #: Inside a drive a path column holding fewer standing pixels than this is free for the
     #: gap (:func:`gap_from_points`; a few are stereo's strays at a wall's foot), and the gap
@@ -234,8 +235,8 @@ def depth_rule(shape: tuple[int, int], cfg: ObstacleConfig, height_unit: float |
 def standing_in_path(floor_points: np.ndarray, camera_height: float, cfg: ObstacleConfig) -> np.ndarray:
     """(H, W) bool: the pixels whose 3D points (``floor_points`` (H, W, 3), floor frame below a
     camera ``camera_height`` metres up; see :mod:`perception.walls`) stand in the driving path:
-    in its columns, ahead within the lookahead, between the point heights, on no wall and not in
-    the corner at a wall's foot, in clusters no smaller than ``min_cluster_share``."""
+    in its columns, ahead within the lookahead, between the point heights, on no wall, not in
+    the corner at a wall's foot, and in a cluster of at least ``min_cluster_share`` of the image."""
     h, w = floor_points.shape[:2]
     y, z = floor_points[..., 1], floor_points[..., 2]
     cols = np.zeros((h, w), bool)
