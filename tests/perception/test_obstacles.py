@@ -148,47 +148,45 @@ def test_inside_a_drive_what_stands_in_the_path_is_an_obstacle_and_a_wall_is_not
                         floor_points=wall)[2] == 0
 
 
+def _verdict(points: np.ndarray, cfg: ObstacleConfig | None = None, f: float = 240.0) -> tuple:
+    """The depth module on (H, W, 3) floor-frame points that a level camera 0.3 m up sees
+    (focal ``f`` px, the horizon at mid-height), the whole image one segment."""
+    h, w = points.shape[:2]
+    return depth_module(np.zeros((h, w), np.int32), 0, np.full((h, w), np.nan), h / 2, f, cfg or ObstacleConfig(),
+                        1 / 0.3, floor_points=points)
+
+
 def test_inside_a_drive_the_blurred_corner_at_a_walls_foot_is_not_an_obstacle():
     h, w, f = 240, 320, 240.0
     cfg = ObstacleConfig()
-    masks = np.zeros((h, w), np.int32)
-
-    def verdict(points, c=cfg):
-        return depth_module(masks, 0, np.full((h, w), np.nan), h / 2, f, c, 1 / 0.3, floor_points=points)
-
     # Stereo's window blurs the floor's nearer depth into the wall's foot: the wall's points 6-7.5
     # cm up come out 7 cm in front of it (off its plane), two rows across the path: 214 pixels.
     pts = _cast(h, w, f, [], 2.0)
     foot = (pts[..., 1] > 1.99) & (pts[..., 2] > 0.06) & (pts[..., 2] < 0.075)
     pts[..., 1][foot] = 1.93
     assert foot[:, w // 3: 2 * w // 3 + 1].sum() > cfg.min_path_share * h * w
-    assert verdict(pts, replace(cfg, wall_corner_m=0.0))[0]
-    found, _, counted, _ = verdict(pts)
+    assert _verdict(pts, replace(cfg, wall_corner_m=0.0))[0]
+    found, _, counted, _ = _verdict(pts)
     assert not found and counted == 0
     # A box against the wall, 0.3 m deep and high, stands out of the corner.
-    found, _, counted, _ = verdict(_cast(h, w, f, [(-0.25, 0.25, 1.7, 2.0, 0.3)], 2.0))
+    found, _, counted, _ = _verdict(_cast(h, w, f, [(-0.25, 0.25, 1.7, 2.0, 0.3)], 2.0))
     assert found and counted > 0.02 * h * w
 
 
 def test_inside_a_drive_scattered_stray_points_are_not_an_obstacle_and_thin_legs_are():
     h, w, f = 240, 320, 240.0
     cfg = ObstacleConfig()
-    masks = np.zeros((h, w), np.int32)
-
-    def verdict(points, c=cfg):
-        return depth_module(masks, 0, np.full((h, w), np.nan), h / 2, f, c, 1 / 0.3, floor_points=points)
-
     # Stereo's strays on a wall 2 m ahead: 250 single pixels 20 cm before it, every 4th of a patch.
     pts = _cast(h, w, f, [], 2.0)
     rows, cols = np.meshgrid(np.arange(80, 120, 4), np.arange(110, 210, 4), indexing="ij")
     pts[rows, cols, 1] = 1.8
-    assert verdict(pts, replace(cfg, min_cluster_share=0.0))[2] == 250
-    found, _, counted, _ = verdict(pts)
+    assert _verdict(pts, replace(cfg, min_cluster_share=0.0))[2] == 250
+    found, _, counted, _ = _verdict(pts)
     assert not found and counted == 0
     # Two legs 2 cm thin (3 pixels across) 1.5 m ahead are runs of pixels: they count.
     legs = [(-0.2, -0.18, 1.5, 1.52, 0.4), (0.18, 0.2, 1.5, 1.52, 0.4)]
-    found, _, counted, _ = verdict(_cast(h, w, f, legs, 2.0))
-    assert found and counted == verdict(_cast(h, w, f, legs, 2.0), replace(cfg, min_cluster_share=0.0))[2]
+    found, _, counted, _ = _verdict(_cast(h, w, f, legs, 2.0))
+    assert found and counted == _verdict(_cast(h, w, f, legs, 2.0), replace(cfg, min_cluster_share=0.0))[2]
 
 
 def test_inside_a_drive_the_gap_ends_at_the_footprint_of_what_stands_in_the_path():
