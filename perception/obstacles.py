@@ -228,7 +228,8 @@ def depth_rule(shape: tuple[int, int], cfg: ObstacleConfig, height_unit: float |
     median depth says it)."""
     basis = _basis(cfg, height_unit, points, floor_points)
     if basis == "pixels":
-        return f"≥ {int(np.ceil(cfg.min_path_share * shape[0] * shape[1]))} px standing in the path, walls excepted"
+        need = int(np.ceil(cfg.min_path_share * shape[0] * shape[1]))
+        return f"≥ {need} px standing in the path; walls, their foot and specks excepted"
     return f"≥ {cfg.min_points} SfM point(s) in the path" if basis == "points" else ""
 
 

@@ -71,7 +71,8 @@ def test_a_frustum_click_opens_the_frame_in_the_inspector(ui):
     assert ui.page.get_by_text("Frame 20 ·").is_visible()
     assert ui.page.get_by_role("cell", name="gap", exact=True).is_visible()
     # Inside the drive the depth module counted the drive's 3D points, and says so.
-    assert ui.page.get_by_role("cell", name="px standing in the path, walls excepted").first.is_visible()
+    rule = "px standing in the path; walls, their foot and specks excepted"
+    assert ui.page.get_by_role("cell", name=rule).first.is_visible()
 
 
 def test_next_steps_to_the_following_frame(ui):
