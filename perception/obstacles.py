@@ -115,6 +115,12 @@ class Verdicts:
     depth_rule: str = ""
 
 
+def _path_columns(width: int, band: tuple[float, float]) -> slice:
+    """The image columns of the driving path: the ``band`` (fractions of the ``width``), widened
+    to whole pixels."""
+    return slice(int(band[0] * width), int(np.ceil(band[1] * width)))
+
+
 def gap_feature(floor: np.ndarray, vp_v: float, band: tuple[float, float], share: float = 0.25) -> float:
     """The gap between the floor ahead and the VP row, as a fraction of the image height (≥ 0).
 
@@ -126,7 +132,7 @@ def gap_feature(floor: np.ndarray, vp_v: float, band: tuple[float, float], share
     takes the top of the floor mask: ``share`` = 1).
     """
     h, w = floor.shape
-    cols = floor[:, int(band[0] * w): int(np.ceil(band[1] * w))]
+    cols = floor[:, _path_columns(w, band)]
     # Rows from the bottom up while the floor lasts: the first non-floor row above the bottom run.
     blocked = ~cols[::-1]
     run = np.where(blocked.any(axis=0), blocked.argmax(axis=0), h)
@@ -241,7 +247,7 @@ def standing_in_path(floor_points: np.ndarray, camera_height: float, cfg: Obstac
     h, w = floor_points.shape[:2]
     y, z = floor_points[..., 1], floor_points[..., 2]
     cols = np.zeros((h, w), bool)
-    cols[:, int(cfg.path_band[0] * w): int(np.ceil(cfg.path_band[1] * w))] = True
+    cols[:, _path_columns(w, cfg.path_band)] = True
     with np.errstate(invalid="ignore"):
         standing = cols & (y > 0) & (y <= cfg.lookahead * camera_height) & \
             (z >= cfg.point_min_height * camera_height) & (z <= cfg.point_max_height * camera_height)
@@ -268,7 +274,7 @@ def gap_from_points(standing: np.ndarray, ahead_m: np.ndarray, camera_height: fl
     camera 0.3 m up it would call only what stands within ~1.7 m an obstacle).
     """
     h, w = standing.shape
-    sl = slice(int(cfg.path_band[0] * w), int(np.ceil(cfg.path_band[1] * w)))
+    sl = _path_columns(w, cfg.path_band)
     cols, near = standing[:, sl], np.where(standing, ahead_m, np.inf)[:, sl]
     blocked = cols.sum(axis=0) >= cfg.gap_min_pixels
     gaps = np.where(blocked, focal_px * camera_height / np.where(blocked, near.min(axis=0), 1.0) / h, 0.0)
