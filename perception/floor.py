@@ -1,15 +1,17 @@
 """The floor module (paper, section 3.3): a bottom region of interest, a segmentation, and the
 merging of segments adjacent to the floor whose depth is similar into one floor mask.
 
-Segments grow into the floor from those covering the square ROI at the bottom centre. A
-neighbour joins when the depth step across the shared boundary is small (a continuous
-surface), its colours are not more typical of what lies above the horizon than of the floor,
-and either its colour is close to the seed floor's or it is close to the floor segment it
-touches across a weak edge (shading and reflections change gradually); a second pass adds
-neighbours clearly floor-coloured by the grown floor's own colours. With the geometric depth
-backend the depth test is the floor plane's: it stops at the horizon. Inside a drive,
-multi-view evidence (a neighbour frame warped by the floor's homography) overrides colour:
-segments that line up join, segments that do not never do.
+Segments grow into the floor from those covering the square ROI at the bottom centre. How
+floor-like each pixel looks is learnt from the image itself (:mod:`perception.floor_likelihood`:
+the seeds' pixels in the ROI against those above the horizon); segments at the ROI are first
+split where that changes (a corridor's white walls fall in one segment with its grey floor). A
+neighbour joins when the depth step across the shared boundary is small (a continuous surface),
+it looks floor-like enough, and either its colour is close to the seed floor's or it is close to
+the floor segment it touches across a weak edge (shading and reflections change gradually); a
+second pass adds neighbours clearly floor-coloured by the grown floor's own colour histogram.
+With the geometric depth backend the depth test is the floor plane's: it stops at the horizon.
+Inside a drive, multi-view evidence (a neighbour frame warped by the floor's homography)
+overrides the looks: segments that line up join, segments that do not never do.
 """
 
 from __future__ import annotations
@@ -19,7 +21,9 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from skimage.measure import label
 
+from perception.floor_likelihood import LikelihoodConfig, floor_likelihood
 from perception.segmentation import Segments
 
 
@@ -41,10 +45,16 @@ class FloorConfig:
     #: A segment joins only when at least this share of its pixels has a known depth (with
     #: the geometric backend: lies below the horizon).
     depth_known: float = 0.9
-    #: A segment joins only when its colours are at least this much more likely (mean log
-    #: ratio) under the seed floor's colour histogram than under that of the pixels above the
-    #: horizon (which are never floor): white walls beside a grey floor stay out.
-    min_log_ratio: float = 0.0
+    #: A segment joins only when its mean floor likelihood p (:mod:`perception.floor_likelihood`)
+    #: has log(p / (1 - p)) at least this (-0.5: p >= 0.38).
+    min_likelihood_logit: float = -0.5
+    likelihood: LikelihoodConfig = LikelihoodConfig()
+    #: Segments reaching into the ROI are split into the parts whose likelihood (smoothed over
+    #: ``split_sigma`` pixels) is above this and those below it; None: no split. Parts under
+    #: ``split_min_share`` of the image stay with the largest part of their segment.
+    split_likelihood: float | None = 0.3
+    split_sigma: float = 2.0
+    split_min_share: float = 0.0005
     #: Second pass: neighbours whose mean log ratio, against the histogram of the floor grown
     #: so far, is at least this join; None: no second pass.
     second_pass_log_ratio: float | None = 1.0
@@ -65,9 +75,11 @@ class Floor:
 
     mask: np.ndarray  #: (H, W) bool
     roi: tuple[int, int, int, int]  #: x0, y0, x1, y1 (pixels, exclusive end)
-    seeds: list[int]  #: segment ids that seeded the floor
-    merged: list[int]  #: segment ids merged into the floor (seeds included)
-    masks: np.ndarray  #: (H, W) int32 partition after merging: the floor is one id (``floor_id``)
+    #: Segment ids that seeded the floor and that were merged into it (seeds included), of the
+    #: partition the module merged: the given one with the segments at the ROI split.
+    seeds: list[int]
+    merged: list[int]
+    masks: np.ndarray  #: (H, W) int32 that partition after merging: the floor is one id (``floor_id``)
     floor_id: int
 
 
@@ -88,13 +100,30 @@ def detect_floor(rgb: np.ndarray, segments: Segments, depth: np.ndarray | None,
         segments: partition of the image (same H, W).
         depth: (H, W) larger = farther, NaN unknown (unknown depth never merges); None: no depth
             test.
-        horizon_v: row of the horizon; None: no colour model of what is not floor.
+        horizon_v: row of the horizon; None: nothing is known not to be floor (no likelihood).
         evidence: (H, W) multi-view floor evidence in -1..1 (see ``FloorConfig``), or None.
     """
     h, w = segments.labels.shape
     lab = cv2.cvtColor(rgb, cv2.COLOR_RGB2LAB).astype(np.float32)
     lab[..., 0] *= 100.0 / 255.0  # OpenCV's 8-bit Lab: L in 0..255, a/b offset by 128
     lab[..., 1:] -= 128.0
+    roi = x0, y0, x1, y1 = bottom_roi((h, w), cfg.roi_size)
+    seeds = _seeds(segments, lab, roi, cfg)
+    top = _rows_above(horizon_v, h)
+    likelihood = None
+    if top is not None:
+        in_front = np.zeros((h, w), bool)
+        in_front[y0:y1, x0:x1] = np.isin(segments.labels[y0:y1, x0:x1], seeds)
+        above = np.zeros((h, w), bool)
+        above[:top] = True
+        likelihood = floor_likelihood(lab, in_front, above, cfg.likelihood)
+    if likelihood is not None and cfg.split_likelihood is not None:
+        segments = _split_at_roi(segments, likelihood, roi, cfg)
+        seeds = _seeds(segments, lab, roi, cfg)
+    ratio = np.zeros(segments.count)
+    if likelihood is not None:
+        p = np.clip(segments.mean(likelihood)[:, 0], 1e-3, 1 - 1e-3)
+        ratio = np.log(p / (1 - p))
     grey = lab[..., 0]
     grad = np.hypot(cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3)) / 4
     color = segments.mean(lab)
@@ -102,20 +131,6 @@ def detect_floor(rgb: np.ndarray, segments: Segments, depth: np.ndarray | None,
     pairs, _, strength, step = segments.boundaries(grad, depth)
     known = np.ones(segments.count, bool) if depth is None else \
         segments.mean(np.isfinite(depth) & (depth > 0))[:, 0] >= cfg.depth_known
-    x0, y0, x1, y1 = bottom_roi((h, w), cfg.roi_size)
-    roi_counts = np.bincount(segments.labels[y0:y1, x0:x1].ravel(), minlength=segments.count)
-    # Seeds cover enough of the ROI and reach its lowest quarter, as the floor in front of the
-    # robot does (an obstacle standing in the ROI rarely reaches the image's lower edge); with
-    # none that large (glare breaks the floor up), the ROI's largest segment that reaches it.
-    at_bottom = np.zeros(segments.count, bool)
-    at_bottom[segments.labels[y1 - max(1, (y1 - y0) // 4):y1, x0:x1]] = True
-    big = roi_counts >= cfg.seed_cover * (x1 - x0) * (y1 - y0)
-    seeds = [int(i) for i in np.flatnonzero(big & at_bottom)] or [int(np.argmax(roi_counts * at_bottom))]
-    # The ROI's other large segments seed too when they look like those (floor further ahead).
-    near = (color[seeds] * areas[seeds, None]).sum(0) / areas[seeds].sum()
-    seeds += [int(i) for i in np.flatnonzero(big & ~at_bottom)
-              if np.linalg.norm(color[i] - near) <= cfg.global_color]
-    ratio = _colour_log_ratio(lab, np.isin(segments.labels, seeds), horizon_v, segments)
     says_floor = np.zeros(segments.count, bool)
     says_not = np.zeros(segments.count, bool)
     if evidence is not None:
@@ -155,7 +170,7 @@ def detect_floor(rgb: np.ndarray, segments: Segments, depth: np.ndarray | None,
                 push(nb)
 
     def by_colour(nb: int, src: int, edge: float) -> float | None:
-        if ratio[nb] < cfg.min_log_ratio:
+        if ratio[nb] < cfg.min_likelihood_logit:
             return None
         g = float(np.linalg.norm(color[nb] - seed_color))
         loc = float(np.linalg.norm(color[nb] - color[src]))
@@ -174,7 +189,56 @@ def detect_floor(rgb: np.ndarray, segments: Segments, depth: np.ndarray | None,
     merged = [int(i) for i in np.flatnonzero(in_floor)]
     floor_id = segments.count
     masks = np.where(mask, floor_id, segments.labels).astype(np.int32)
-    return Floor(mask, (x0, y0, x1, y1), seeds, merged, masks, floor_id)
+    return Floor(mask, roi, seeds, merged, masks, floor_id)
+
+
+def _seeds(segments: Segments, lab: np.ndarray, roi: tuple[int, int, int, int], cfg: FloorConfig) -> list[int]:
+    """The segments the floor grows from: those covering at least ``seed_cover`` of the ROI and
+    reaching its lowest quarter, as the floor in front of the robot does (an obstacle standing
+    in the ROI rarely reaches the image's lower edge); with none that large (glare breaks the
+    floor up), the ROI's largest segment that reaches it. The ROI's other large segments seed
+    too when they look like those (floor further ahead)."""
+    x0, y0, x1, y1 = roi
+    color = segments.mean(lab)
+    areas = segments.areas()
+    roi_counts = np.bincount(segments.labels[y0:y1, x0:x1].ravel(), minlength=segments.count)
+    at_bottom = np.zeros(segments.count, bool)
+    at_bottom[segments.labels[y1 - max(1, (y1 - y0) // 4):y1, x0:x1]] = True
+    big = roi_counts >= cfg.seed_cover * (x1 - x0) * (y1 - y0)
+    seeds = [int(i) for i in np.flatnonzero(big & at_bottom)] or [int(np.argmax(roi_counts * at_bottom))]
+    near = (color[seeds] * areas[seeds, None]).sum(0) / areas[seeds].sum()
+    return seeds + [int(i) for i in np.flatnonzero(big & ~at_bottom)
+                    if np.linalg.norm(color[i] - near) <= cfg.global_color]
+
+
+def _split_at_roi(segments: Segments, likelihood: np.ndarray, roi: tuple[int, int, int, int], cfg: FloorConfig
+                  ) -> Segments:
+    """``segments`` with those reaching into the ROI cut into 4-connected pieces where the
+    smoothed (H, W) floor ``likelihood`` crosses ``cfg.split_likelihood``; pieces smaller than
+    ``cfg.split_min_share`` of the image stay with their segment's largest piece."""
+    labels = segments.labels
+    h, w = labels.shape
+    x0, y0, x1, y1 = roi
+    at_roi = np.zeros(segments.count, bool)
+    at_roi[labels[y0:y1, x0:x1]] = True
+    likely = cv2.GaussianBlur(likelihood, (0, 0), cfg.split_sigma) >= cfg.split_likelihood
+    pieces = label(labels.astype(np.int64) * 2 + (likely | ~at_roi[labels]), background=-1, connectivity=1)
+    size = np.bincount(pieces.ravel())
+    parent = np.zeros(len(size), np.int64)
+    parent[pieces.ravel()] = labels.ravel()
+    by_size = np.argsort(size, kind="stable")
+    largest = np.zeros(segments.count, np.int64)
+    largest[parent[by_size]] = by_size  # the last (largest) piece of each segment wins
+    target = np.where(size < cfg.split_min_share * h * w, largest[parent], np.arange(len(size)))
+    _, compact = np.unique(target[pieces], return_inverse=True)
+    return Segments(compact.reshape(h, w).astype(np.int32))
+
+
+def _rows_above(horizon_v: float | None, h: int) -> int | None:
+    """How many image rows lie above the horizon (never floor); None when under 5 % of the
+    ``h`` rows (too few to learn what is not floor from) or no horizon is known."""
+    top = int(np.clip(np.floor(horizon_v), 0, h)) if horizon_v is not None else 0
+    return top if top >= 0.05 * h else None
 
 
 def _colour_log_ratio(lab: np.ndarray, floor: np.ndarray, horizon_v: float | None, segments: Segments
@@ -182,9 +246,8 @@ def _colour_log_ratio(lab: np.ndarray, floor: np.ndarray, horizon_v: float | Non
     """(count,) mean log p(colour | floor) / p(colour | above the horizon) of each segment's
     pixels, from 8x8x8-bin Lab histograms (a colour seen in neither scores 0, whatever the two
     sample sizes); zeros when the image shows less than 5 % above the horizon."""
-    h = lab.shape[0]
-    top = int(np.clip(np.floor(horizon_v), 0, h)) if horizon_v is not None else 0
-    if top < 0.05 * h or not floor.any():
+    top = _rows_above(horizon_v, lab.shape[0])
+    if top is None or not floor.any():
         return np.zeros(segments.count)
     q = np.clip(((lab + [0.0, 128.0, 128.0]) / [100.0 / 8, 256.0 / 8, 256.0 / 8]).astype(np.int32), 0, 7)
     code = (q[..., 0] * 64 + q[..., 1] * 8 + q[..., 2])

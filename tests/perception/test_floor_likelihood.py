@@ -1,0 +1,63 @@
+"""The per-image floor likelihood and the floor module's split of segments at the ROI, on a
+white corridor whose floor has its walls' colour but not their smoothness."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import cv2
+import numpy as np
+
+from perception.floor import FloorConfig, detect_floor
+from perception.floor_likelihood import floor_likelihood, local_colour
+from perception.segmentation import Segments
+
+H, W, HORIZON, VP_X = 120, 160, 40, 80
+
+
+def _white_corridor() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(rgb, Lab, floor mask): smooth white walls all round; below the horizon a floor wedge
+    towards the VP, the same mean white but speckled (std 12 grey levels)."""
+    rng = np.random.default_rng(0)
+    floor = np.zeros((H, W), np.uint8)
+    cv2.fillPoly(floor, [np.array([[VP_X, HORIZON], [W - 40, H], [40, H]], np.int32)], 1)
+    floor = floor.astype(bool)
+    grey = 200 + rng.normal(0, 2, (H, W))
+    grey[floor] = 200 + rng.normal(0, 12, floor.sum())
+    rgb = np.repeat(np.clip(grey, 0, 255).astype(np.uint8)[..., None], 3, axis=2)
+    lab = cv2.cvtColor(rgb, cv2.COLOR_RGB2LAB).astype(np.float32)
+    lab[..., 0] *= 100.0 / 255.0
+    lab[..., 1:] -= 128.0
+    return rgb, lab, floor
+
+
+def test_the_likelihood_tells_a_speckled_floor_from_smooth_walls_of_its_colour():
+    _, lab, floor = _white_corridor()
+    front = np.zeros((H, W), bool)
+    front[90:, 65:95] = True  # the bottom ROI: floor
+    above = np.zeros((H, W), bool)
+    above[:HORIZON] = True
+    p = floor_likelihood(lab, front, above)
+    assert p.shape == (H, W) and p.dtype == np.float32
+    inner = cv2.erode(floor.astype(np.uint8), np.ones((11, 11), np.uint8)).astype(bool)
+    lower_walls = ~cv2.dilate(floor.astype(np.uint8), np.ones((11, 11), np.uint8)).astype(bool)
+    lower_walls[:HORIZON + 5] = False
+    assert p[inner].mean() > 0.8 and p[lower_walls].mean() < 0.2
+    assert np.abs(local_colour(lab, 9)[..., 0] - lab[..., 0].mean()).max() < 12  # the means do not separate them
+    few = np.zeros((H, W), bool)
+    few[-1, 70:80] = True  # 10 floor pixels: too few to learn from
+    assert floor_likelihood(lab, few, above) is None
+
+
+def test_a_segment_holding_the_floor_and_the_walls_beside_it_is_split_at_the_roi():
+    """corridor_01: one segment ran from the floor up the white walls on both sides."""
+    rgb, _, floor = _white_corridor()
+    labels = np.zeros((H, W), np.int32)
+    labels[HORIZON:] = 1  # the floor and the lower walls: one segment
+    fl = detect_floor(rgb, Segments(labels), None, float(HORIZON))
+    lower_walls = ~floor
+    lower_walls[:HORIZON] = False
+    assert fl.mask[lower_walls].mean() < 0.1
+    assert 2 * (fl.mask & floor).sum() / (fl.mask.sum() + floor.sum()) > 0.9
+    unsplit = detect_floor(rgb, Segments(labels), None, float(HORIZON), replace(FloorConfig(), split_likelihood=None))
+    assert unsplit.mask[lower_walls].mean() > 0.9
