@@ -80,15 +80,13 @@ def floor_depth_evidence(depth: np.ndarray, K: np.ndarray, cam_from_world: np.nd
 
     Args:
         depth: (H, W) metres along the optical axis, NaN or <= 0 unknown.
-        K: (3, 3) intrinsics of the depth map's pixels.
+        K: (3, 3) intrinsics of the depth map's pixels (pixel centres at +0.5).
         cam_from_world: (3, 4) pose in the Z-up metric world, floor at z = 0.
     """
     h, w = depth.shape
     up = cam_from_world[:, 2]  # world +Z in camera coordinates
     height = float(camera_centers(cam_from_world[None])[0, 2])
-    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-    rays = np.linalg.inv(K) @ np.stack([u.ravel(), v.ravel(), np.ones(u.size)])  # z = 1
-    down = (up @ rays).reshape(h, w)  # < 0: the ray descends and meets the floor
+    down = np.einsum("i,ihw->hw", up, pixel_rays(K, h, w))  # < 0: the ray descends and meets the floor
     with np.errstate(divide="ignore", invalid="ignore"):
         floor = np.where(down < -1e-6, -height / down, np.nan)
         ratio = depth / floor

@@ -29,6 +29,10 @@ def test_floor_depth_evidence_marks_the_floor_and_what_stands_on_it(small_drive)
         assert said.sum() > 1000 and (e[said] < -0.5).mean() > 0.85
         horizon = int(np.ceil(K[1, 2] + 2))  # the camera looks 4 degrees down: above the centre row is sky
         assert not e[:horizon - 40].any()
+        # Exact depth meets the floor plane through the pixel centres: within 0.3 % (through the
+        # pixel corners 99.5 % of it is farther off: they aim half a pixel high).
+        tight = floor_depth_evidence(depth, K, pose, tolerance=0.003, rise=0.01)
+        assert (tight[floor] == 1).mean() > 0.97
     # Unknown depth, and depth beyond the floor (a reflection in a glossy floor), say nothing.
     far = floor_depth_evidence(np.where(floor, depth * 1.5, np.nan), K, pose)
     assert not far.any()
