@@ -108,7 +108,8 @@ def detect_floor(rgb: np.ndarray, segments: Segments, depth: np.ndarray | None,
     lab[..., 0] *= 100.0 / 255.0  # OpenCV's 8-bit Lab: L in 0..255, a/b offset by 128
     lab[..., 1:] -= 128.0
     roi = x0, y0, x1, y1 = bottom_roi((h, w), cfg.roi_size)
-    seeds = _seeds(segments, lab, roi, cfg)
+    color = segments.mean(lab)
+    seeds = _seeds(segments, color, roi, cfg)
     top = _rows_above(horizon_v, h)
     likelihood = None
     if top is not None:
@@ -119,14 +120,14 @@ def detect_floor(rgb: np.ndarray, segments: Segments, depth: np.ndarray | None,
         likelihood = floor_likelihood(lab, in_front, above, cfg.likelihood)
     if likelihood is not None and cfg.split_likelihood is not None:
         segments = _split_at_roi(segments, likelihood, roi, cfg)
-        seeds = _seeds(segments, lab, roi, cfg)
+        color = segments.mean(lab)
+        seeds = _seeds(segments, color, roi, cfg)
     ratio = np.zeros(segments.count)
     if likelihood is not None:
         p = np.clip(segments.mean(likelihood)[:, 0], 1e-3, 1 - 1e-3)
         ratio = np.log(p / (1 - p))
     grey = lab[..., 0]
     grad = np.hypot(cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3)) / 4
-    color = segments.mean(lab)
     areas = segments.areas()
     pairs, _, strength, step = segments.boundaries(grad, depth)
     known = np.ones(segments.count, bool) if depth is None else \
@@ -192,14 +193,13 @@ def detect_floor(rgb: np.ndarray, segments: Segments, depth: np.ndarray | None,
     return Floor(mask, roi, seeds, merged, masks, floor_id)
 
 
-def _seeds(segments: Segments, lab: np.ndarray, roi: tuple[int, int, int, int], cfg: FloorConfig) -> list[int]:
-    """The segments the floor grows from: those covering at least ``seed_cover`` of the ROI and
+def _seeds(segments: Segments, color: np.ndarray, roi: tuple[int, int, int, int], cfg: FloorConfig) -> list[int]:
+    """The segments the floor grows from (``color``: (count, 3) their mean Lab): those covering at least ``seed_cover`` of the ROI and
     reaching its lowest quarter, as the floor in front of the robot does (an obstacle standing
     in the ROI rarely reaches the image's lower edge); with none that large (glare breaks the
     floor up), the ROI's largest segment that reaches it. The ROI's other large segments seed
     too when they look like those (floor further ahead)."""
     x0, y0, x1, y1 = roi
-    color = segments.mean(lab)
     areas = segments.areas()
     roi_counts = np.bincount(segments.labels[y0:y1, x0:x1].ravel(), minlength=segments.count)
     at_bottom = np.zeros(segments.count, bool)
