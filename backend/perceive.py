@@ -189,13 +189,25 @@ def _pt(p) -> list[float] | None:
     return None if p is None else [float(p[0]), float(p[1])]
 
 
+def _likelihood(p) -> dict | None:
+    """The floor likelihood's mean on the floor mask and on the rest below the horizon (how well
+    the image's own floor and not-floor told each other apart), or None when not learnt."""
+    like = p.floor.likelihood
+    if like is None:
+        return None
+    below = np.arange(like.shape[0])[:, None] >= p.horizon_v
+    rest = below & ~p.floor.mask
+    return {"floor": float(like[p.floor.mask].mean()) if p.floor.mask.any() else None,
+            "rest": float(like[rest].mean()) if rest.any() else None}
+
+
 def detections(p) -> dict:
     """One frame's :class:`perception.pipeline.Perception` as module -> (verdict, feature, values)."""
     v = p.verdicts
     oc = p.floor
     return {"analysis_shape": list(p.shape), "scale": p.scale, "timings": p.timings, "modules": {
         "floor": (None, float(oc.mask.mean()), {"roi": list(oc.roi), "seeds": len(oc.seeds),
-                                                  "merged": len(oc.merged)}),
+                                                  "merged": len(oc.merged), "likelihood": _likelihood(p)}),
         "vp": (None, None, {"edge": _pt(p.edge_vp), "depth": _pt(p.depth_vp), "fused": _pt(p.fused_vp),
                             "region": p.vp_region, "pyramid": p.pyramid_vps.tolist(), "horizon_v": p.horizon_v,
                             "horizon_source": p.horizon_source}),

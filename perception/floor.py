@@ -81,6 +81,9 @@ class Floor:
     merged: list[int]
     masks: np.ndarray  #: (H, W) int32 that partition after merging: the floor is one id (``floor_id``)
     floor_id: int
+    #: (H, W) float32 0..1 floor likelihood (:mod:`perception.floor_likelihood`); None when the
+    #: image gave too little to learn it from (no horizon, or too few seed pixels).
+    likelihood: np.ndarray | None = None
 
 
 def bottom_roi(shape: tuple[int, int], size: float) -> tuple[int, int, int, int]:
@@ -190,7 +193,7 @@ def detect_floor(rgb: np.ndarray, segments: Segments, depth: np.ndarray | None,
     merged = [int(i) for i in np.flatnonzero(in_floor)]
     floor_id = segments.count
     masks = np.where(mask, floor_id, segments.labels).astype(np.int32)
-    return Floor(mask, roi, seeds, merged, masks, floor_id)
+    return Floor(mask, roi, seeds, merged, masks, floor_id, likelihood)
 
 
 def _seeds(segments: Segments, color: np.ndarray, roi: tuple[int, int, int, int], cfg: FloorConfig) -> list[int]:

@@ -164,8 +164,11 @@ class Inspector:
         lines.append(f"| **fused** | | | {_verdict(modules.get('fused', {}).get('verdict'))} |")
         vp = modules.get("vp", {}).get("values", {})
         pts = ", ".join(f"{k} ({p[0]:.0f}, {p[1]:.0f})" for k in ("edge", "depth", "fused") if (p := vp.get(k)))
-        lines += ["", f"Vanishing points (analysis px): {pts or 'none'}",
-                  f"Floor: {modules.get('floor', {}).get('feature') or 0:.0%} of the image"]
+        floor = f"Floor: {modules.get('floor', {}).get('feature') or 0:.0%} of the image"
+        like = modules.get("floor", {}).get("values", {}).get("likelihood") or {}
+        if like.get("floor") is not None and like.get("rest") is not None:
+            floor += f"; floor likelihood {like['floor']:.2f} on it, {like['rest']:.2f} on the rest below the horizon"
+        lines += ["", f"Vanishing points (analysis px): {pts or 'none'}", floor]
         return "\n".join(lines)
 
     def _show_review(self, review: dict | None) -> None:

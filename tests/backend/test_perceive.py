@@ -51,6 +51,10 @@ def test_perceive_stage_stores_every_module_and_resumes(small_drive, tmp_path, c
     assert vp[f]["horizon_source"] == "hint"  # from the pose: the world is Z up
     depth = {i: json.loads(values) for i, m, _, _, values, _ in rows if m == "depth"}
     assert depth[f]["depth_source"] == "drive+geometric" and depth[f]["metric"]  # the depth stage's map
+    floor = {i: json.loads(values) for i, m, _, _, values, _ in rows if m == "floor"}
+    # The floor likelihood, learnt from each frame itself, is higher on its floor than on the rest
+    # below the horizon (0.57-0.72 against 0.08-0.30 on these frames).
+    assert all(v["likelihood"]["floor"] > v["likelihood"]["rest"] + 0.25 for v in floor.values())
     # The horizon of frame f's stored pose (the pose's own accuracy is tests/backend/test_demo.py's).
     store = Workspace(ws).store()
     with store.reader() as con:
