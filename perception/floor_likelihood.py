@@ -26,7 +26,7 @@ class LikelihoodConfig:
     #: Side of the square window the colour mean and spread are taken over.
     window: int = 9
     #: The forest: few shallow trees score smoothly (deep ones are sure of everything) and fast.
-    trees: int = 10
+    trees: int = 6
     max_depth: int = 10
     min_leaf: int = 5
     #: Pixels drawn from each side to train on, and the fewest either side must have.
