@@ -197,11 +197,11 @@ def detect_floor(rgb: np.ndarray, segments: Segments, depth: np.ndarray | None,
 
 
 def _seeds(segments: Segments, color: np.ndarray, roi: tuple[int, int, int, int], cfg: FloorConfig) -> list[int]:
-    """The segments the floor grows from (``color``: (count, 3) their mean Lab): those covering at least ``seed_cover`` of the ROI and
-    reaching its lowest quarter, as the floor in front of the robot does (an obstacle standing
-    in the ROI rarely reaches the image's lower edge); with none that large (glare breaks the
-    floor up), the ROI's largest segment that reaches it. The ROI's other large segments seed
-    too when they look like those (floor further ahead)."""
+    """The segments the floor grows from (``color``: (count, 3) their mean Lab): those covering
+    at least ``seed_cover`` of the ROI and reaching its lowest quarter, as the floor in front of
+    the robot does (an obstacle standing in the ROI rarely reaches the image's lower edge); with
+    none that large (glare breaks the floor up), the ROI's largest segment that reaches it. The
+    ROI's other large segments seed too when they look like those (floor further ahead)."""
     x0, y0, x1, y1 = roi
     areas = segments.areas()
     roi_counts = np.bincount(segments.labels[y0:y1, x0:x1].ravel(), minlength=segments.count)
@@ -229,9 +229,10 @@ def _split_at_roi(segments: Segments, likelihood: np.ndarray, roi: tuple[int, in
     size = np.bincount(pieces.ravel())
     parent = np.zeros(len(size), np.int64)
     parent[pieces.ravel()] = labels.ravel()
-    by_size = np.argsort(size, kind="stable")
+    order = np.lexsort((size, parent))  # by segment, then by size: each segment's largest piece last
+    last = np.r_[np.flatnonzero(np.diff(parent[order])), len(order) - 1]
     largest = np.zeros(segments.count, np.int64)
-    largest[parent[by_size]] = by_size  # the last (largest) piece of each segment wins
+    largest[parent[order[last]]] = order[last]
     target = np.where(size < cfg.split_min_share * h * w, largest[parent], np.arange(len(size)))
     _, compact = np.unique(target[pieces], return_inverse=True)
     return Segments(compact.reshape(h, w).astype(np.int32))

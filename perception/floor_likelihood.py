@@ -4,7 +4,7 @@ Every image labels part of itself: the floor in front of the robot (the floor mo
 the bottom ROI) is floor, and nothing above the horizon is. A small extremely randomised forest
 (scikit-learn) learns per image which local colours and textures (mean and spread of CIE Lab over
 a small window) tell the two apart and scores every pixel. It separates the floor from what is
-not floor below the horizon with a per-pixel ROC AUC of 0.92 on ``../shared/data/floorseg``,
+not floor below the horizon with a per-pixel ROC AUC of 0.91 on ``../shared/data/floorseg``,
 where the colour histograms of the two (:func:`perception.floor._colour_log_ratio`) reach 0.79:
 a corridor's white walls have the floor's colour but not its texture. Copies of the floor
 samples a little darker and brighter stand for the far floor, which is lit differently.
@@ -65,8 +65,8 @@ def floor_likelihood(lab: np.ndarray, floor: np.ndarray, not_floor: np.ndarray,
         return samples[rng.choice(len(samples), min(n, len(samples)), replace=False)]
 
     pos, neg = draw(floor, cfg.positives), draw(not_floor, cfg.negatives)
-    brighter = [pos * np.array([f, 1, 1, f, 1, 1], np.float32) for f in cfg.brightness]
-    pos = np.concatenate([pos, *brighter])
+    relit = [pos * np.array([f, 1, 1, f, 1, 1], np.float32) for f in cfg.brightness]  # L's mean and spread
+    pos = np.concatenate([pos, *relit])
     forest = ExtraTreesClassifier(cfg.trees, max_depth=cfg.max_depth, min_samples_leaf=cfg.min_leaf, n_jobs=1,
                                   random_state=cfg.seed, class_weight="balanced")
     forest.fit(np.concatenate([pos, neg]), np.r_[np.ones(len(pos)), np.zeros(len(neg))])
