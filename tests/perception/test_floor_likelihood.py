@@ -61,3 +61,19 @@ def test_a_segment_holding_the_floor_and_the_walls_beside_it_is_split_at_the_roi
     assert 2 * (fl.mask & floor).sum() / (fl.mask.sum() + floor.sum()) > 0.9
     unsplit = detect_floor(rgb, Segments(labels), None, float(HORIZON), replace(FloorConfig(), split_likelihood=None))
     assert unsplit.mask[lower_walls].mean() > 0.9
+
+
+def test_the_split_cuts_only_segments_at_the_roi_and_keeps_specks_with_their_segment():
+    from perception.floor import _split_at_roi, bottom_roi
+
+    labels = np.zeros((H, W), np.int32)
+    labels[:HORIZON] = 1  # above the horizon: not at the ROI
+    likelihood = np.ones((H, W), np.float32)
+    likelihood[50:80, 10:40] = 0.0  # a large unlikely part of the segment at the ROI: split off
+    likelihood[60:68, 120:128] = 0.0  # an unlikely speck (under 1 % of the image): stays
+    likelihood[5:35, 10:40] = 0.0  # unlikely, but in the segment away from the ROI: stays
+    cfg = replace(FloorConfig(), split_min_share=0.01)
+    out = _split_at_roi(Segments(labels), likelihood, bottom_roi((H, W), cfg.roi_size), cfg).labels
+    assert len(np.unique(out)) == 3
+    assert len(np.unique(out[:HORIZON])) == 1 and out[0, 0] not in out[HORIZON:]
+    assert out[65, 25] != out[100, 80] and out[64, 124] == out[100, 80]
