@@ -55,7 +55,11 @@ class FusionConfig:
     #: A surface needs this much integrated weight (about: frames that saw it) to be extracted;
     #: above 1, one frame's stray depth does not make a surface.
     weight_threshold: float = 1.5
-    block_count: int = 40000  #: initial hash-map size (grows as needed)
+    #: Initial size of the TSDF's hash map, in blocks of 16³ voxels (80 kB each); None: 1.2 x the
+    #: blocks the frames' depth touches, about (:func:`blocks_touched`). The map grows past it, but each
+    #: growth copies every block, and allocating far more than needed costs seconds too (40000
+    #: blocks: 3.3 GB, 5-15 s, where the demo drive touches 12000).
+    block_count: int | None = None
     visibility_tol: float = 0.03  #: relative depth agreement for "the frame saw this vertex"
 
 
@@ -124,12 +128,13 @@ def integrate(frames: Iterable[FusionFrame], voxel_m: float, cfg: FusionConfig =
     import open3d as o3d
     import open3d.core as o3c
 
-    cpu = o3c.Device("CPU:0")
+    frames = list(frames)
+    trunc_mult, depth_max = float(cfg.trunc_voxels), float(cfg.depth_max_m)
+    blocks = cfg.block_count or max(1024, int(1.2 * blocks_touched(frames, voxel_m, voxel_m * trunc_mult, depth_max)))
     vbg = o3d.t.geometry.VoxelBlockGrid(
         attr_names=("tsdf", "weight", "color"), attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
-        attr_channels=((1), (1), (3)), voxel_size=voxel_m, block_resolution=16, block_count=cfg.block_count,
-        device=cpu)
-    trunc_mult, depth_max = float(cfg.trunc_voxels), float(cfg.depth_max_m)
+        attr_channels=((1), (1), (3)), voxel_size=voxel_m, block_resolution=16, block_count=blocks,
+        device=o3c.Device("CPU:0"))
     n = 0
     clock = time.perf_counter()
     for f in frames:
@@ -157,6 +162,28 @@ def integrate(frames: Iterable[FusionFrame], voxel_m: float, cfg: FusionConfig =
                     np.asarray(mesh.vertices, np.float32), np.asarray(mesh.triangles, np.int32),
                     rgb(np.asarray(mesh.vertex_colors)), np.asarray(mesh.vertex_normals, np.float32), n,
                     seconds | {"extract": time.perf_counter() - clock})
+
+
+def blocks_touched(frames: list[FusionFrame], voxel_m: float, trunc_m: float, depth_max_m: float,
+                   stride: int = 2) -> int:
+    """About how many TSDF blocks (16³ voxels of ``voxel_m`` metres) the frames' depth touches: the
+    blocks of every ``stride``-th pixel's 3D point and of the points ``trunc_m`` before and behind
+    it along its ray (world frame; depths beyond ``depth_max_m`` are not fused): 0.9-1.25 x the
+    blocks open3d allocates (a test room at 2 cm voxels, the demo drive at 1.26 cm)."""
+    block = 16 * voxel_m
+    keys = []
+    for f in frames:
+        o = stride // 2
+        d = f.depth[o::stride, o::stride]
+        ok = np.isfinite(d) & (d > 0) & (d <= depth_max_m)
+        v, u = np.nonzero(ok)
+        ray = np.linalg.inv(f.K) @ np.stack([u * stride + o + 0.5, v * stride + o + 0.5, np.ones(len(u))])
+        R, t = np.asarray(f.cam_from_world, np.float64)[:, :3], np.asarray(f.cam_from_world, np.float64)[:, 3:]
+        step = trunc_m / np.linalg.norm(ray, axis=0)  # trunc_m along the ray, in depth units
+        ijk = np.concatenate([np.floor((R.T @ (ray * (d[ok] + s * step) - t)).T / block).astype(np.int64)
+                              for s in (-1.0, 0.0, 1.0)]) + (1 << 20)
+        keys.append(np.unique((ijk[:, 0] << 42) | (ijk[:, 1] << 21) | ijk[:, 2]))
+    return len(np.unique(np.concatenate(keys))) if keys else 0
 
 
 def fuse_labels(positions: np.ndarray, frames: Iterable[FusionFrame], cfg: FusionConfig = FusionConfig()

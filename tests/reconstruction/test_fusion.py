@@ -14,6 +14,7 @@ from reconstruction.fusion import (
     FusionFrame,
     LabelFusion,
     StructureConfig,
+    blocks_touched,
     fuse_labels,
     integrate,
     refine_labels,
@@ -91,6 +92,28 @@ def test_tsdf_fusion_puts_the_surfaces_where_they_are(room):
     assert np.median(d_room[~on_box]) < 0.3 * voxel and np.percentile(d_room[~on_box], 95) < voxel
     assert on_box.sum() > 500
     assert set(fused.seconds) == {"integrate", "extract"}
+
+
+def test_the_tsdf_is_sized_to_the_blocks_the_depth_touches(room):
+    """open3d's hash map is allocated up front (80 kB a block): sized by ``blocks_touched``, not
+    a fixed 40000 (3.3 GB), it holds what integration needs, and the mesh is the same."""
+    import open3d as o3d
+    import open3d.core as o3c
+
+    voxel, cfg = 0.02, FusionConfig()
+    estimate = blocks_touched(room, voxel, voxel * cfg.trunc_voxels, cfg.depth_max_m)
+    vbg = o3d.t.geometry.VoxelBlockGrid(("tsdf", "weight", "color"), (o3c.float32,) * 3, ((1), (1), (3)), voxel, 16,
+                                        100, o3c.Device("CPU:0"))
+    for f in room:
+        depth = o3d.t.geometry.Image(o3c.Tensor(np.nan_to_num(f.depth)))
+        T = o3c.Tensor(np.vstack([f.cam_from_world, [0, 0, 0, 1]]))
+        vbg.hashmap().activate(vbg.compute_unique_block_coordinates(depth, o3c.Tensor(K), T, 1.0, 8.0,
+                                                                    float(cfg.trunc_voxels)))
+    used = vbg.hashmap().size()
+    assert used <= 1.2 * estimate and estimate <= 1.5 * used  # 1081 used, 998 estimated
+    sized, fixed = integrate(room, voxel, cfg), integrate(room, voxel, FusionConfig(block_count=40000))
+    assert len(sized.vertices) == len(fixed.vertices) and len(sized.faces) == len(fixed.faces)
+    assert np.allclose(np.sort(sized.vertices, axis=0), np.sort(fixed.vertices, axis=0))
 
 
 def test_label_fusion_votes_and_remembers_the_frames(room):
