@@ -56,7 +56,7 @@ class FusionConfig:
     #: above 1, one frame's stray depth does not make a surface.
     weight_threshold: float = 1.5
     #: Initial size of the TSDF's hash map, in blocks of 16³ voxels (80 kB each); None: 1.2 x the
-    #: blocks the frames' depth touches, about (:func:`blocks_touched`). The map grows past it, but each
+    #: blocks the frames' depth touches (:func:`blocks_touched`). The map grows past it, but each
     #: growth copies every block, and allocating far more than needed costs seconds too (40000
     #: blocks: 3.3 GB, 5-15 s, where the demo drive touches 12000).
     block_count: int | None = None
