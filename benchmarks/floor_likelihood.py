@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import re
 from collections import defaultdict
 from pathlib import Path
 
@@ -54,7 +53,7 @@ def main() -> None:
         if t.all() or not t.any():
             left_out += 1
             continue
-        groups[re.sub(r"_f\d+$", "", path.stem)].append(float(roc_auc_score(t, like[scored])))
+        groups[path.stem.rsplit("_f", 1)[0]].append(float(roc_auc_score(t, like[scored])))  # as eval floor
     every = [a for v in groups.values() for a in v]
     result = {"images": len(every), "left_out": left_out, "auc": float(np.mean(every)),
               "per_group": {g: {"images": len(v), "auc": float(np.mean(v))} for g, v in sorted(groups.items())}}

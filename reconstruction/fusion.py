@@ -31,6 +31,7 @@ import numpy as np
 
 from perception.labels import Label
 from perception.walls import WallConfig, wall_points
+from reconstruction.depth import pixel_rays
 
 #: The labels a fused map keeps; everything else becomes OTHER (a picture is part of its wall).
 MAP_LABELS = (Label.OTHER, Label.FLOOR, Label.WALL, Label.OBSTACLE)
@@ -176,9 +177,9 @@ def blocks_touched(frames: list[FusionFrame], voxel_m: float, trunc_m: float, de
         o = stride // 2
         d = f.depth[o::stride, o::stride]
         ok = np.isfinite(d) & (d > 0) & (d <= depth_max_m)
-        v, u = np.nonzero(ok)
-        ray = np.linalg.inv(f.K) @ np.stack([u * stride + o + 0.5, v * stride + o + 0.5, np.ones(len(u))])
-        R, t = np.asarray(f.cam_from_world, np.float64)[:, :3], np.asarray(f.cam_from_world, np.float64)[:, 3:]
+        ray = pixel_rays(f.K, *f.depth.shape)[:, o::stride, o::stride][:, ok]
+        pose = np.asarray(f.cam_from_world, np.float64)
+        R, t = pose[:, :3], pose[:, 3:]
         step = trunc_m / np.linalg.norm(ray, axis=0)  # trunc_m along the ray, in depth units
         ijk = np.concatenate([np.floor((R.T @ (ray * (d[ok] + s * step) - t)).T / block).astype(np.int64)
                               for s in (-1.0, 0.0, 1.0)]) + (1 << 20)
