@@ -3,7 +3,9 @@
     .venv/bin/python benchmarks/perception_speed.py IMAGE_OR_FOLDER... [--frames 40] [--json PATH]
 
 Images are resized to 640 px wide (aspect kept) before timing, so only perception is timed
-(not decoding). OpenCV uses its default threads; the stage runs two such processes.
+(not decoding). OpenCV uses its default threads; the stage runs two such processes. The frames
+are timed twice: as the pipeline runs (the segmentation in a thread beside the edge VPs: the
+figure), and with everything one after the other, which gives each module's own time.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from perception.pipeline import Perceiver
+from perception.pipeline import Perceiver, PerceptionConfig
 
 
 def main() -> None:
@@ -41,25 +43,33 @@ def main() -> None:
     for f in files:
         img = cv2.cvtColor(cv2.imread(str(f)), cv2.COLOR_BGR2RGB)
         images.append(cv2.resize(img, (640, round(img.shape[0] * 640 / img.shape[1])), interpolation=cv2.INTER_AREA))
-    p = Perceiver()
-    p(images[0])  # warm-up: imports, LSD and scikit-image initialisation
-    per_module: dict[str, list[float]] = {}
-    totals = []
+    totals, _ = _time(Perceiver(), images)
+    sequential, per_module = _time(Perceiver(PerceptionConfig(overlap=False)), images)
+    result = {"machine": f"{os.cpu_count()} cores", "frames": len(images), "size": "640 wide",
+              "seconds_per_frame": float(np.mean(totals)), "p95_seconds": float(np.percentile(totals, 95)),
+              "sequential_seconds_per_frame": float(np.mean(sequential)),
+              "modules_ms": {k: 1000 * float(np.mean(v)) for k, v in per_module.items()}}
+    print(f"{len(images)} frames, 640 px wide, {os.cpu_count()} cores: {result['seconds_per_frame']:.3f} s/frame "
+          f"(p95 {result['p95_seconds']:.3f}); one module after the other "
+          f"{result['sequential_seconds_per_frame']:.3f} s/frame:")
+    for k, v in result["modules_ms"].items():
+        print(f"  {k:<14} {v:7.1f} ms")
+    if args.json:
+        args.json.write_text(json.dumps(result, indent=1))
+
+
+def _time(p: Perceiver, images: list[np.ndarray]) -> tuple[list[float], dict[str, list[float]]]:
+    """Seconds per image, and each module's seconds per image, after a warm-up call (imports,
+    LSD and scikit-image initialisation)."""
+    p(images[0])
+    totals, per_module = [], {}
     for img in images:
         t0 = time.perf_counter()
         r = p(img)
         totals.append(time.perf_counter() - t0)
         for k, v in r.timings.items():
             per_module.setdefault(k, []).append(v)
-    result = {"machine": f"{os.cpu_count()} cores", "frames": len(images), "size": "640 wide",
-              "seconds_per_frame": float(np.mean(totals)), "p95_seconds": float(np.percentile(totals, 95)),
-              "modules_ms": {k: 1000 * float(np.mean(v)) for k, v in per_module.items()}}
-    print(f"{len(images)} frames, 640 px wide, {os.cpu_count()} cores: {result['seconds_per_frame']:.3f} s/frame "
-          f"(p95 {result['p95_seconds']:.3f})")
-    for k, v in result["modules_ms"].items():
-        print(f"  {k:<14} {v:7.1f} ms")
-    if args.json:
-        args.json.write_text(json.dumps(result, indent=1))
+    return totals, per_module
 
 
 if __name__ == "__main__":

@@ -188,7 +188,8 @@ def depth_module(masks: np.ndarray, floor_id: int, depth: np.ndarray, horizon_v:
         path &= ok & (np.nan_to_num(d, nan=np.inf) * height_unit <= cfg.lookahead)
     area_below = np.bincount(ids, below.astype(float), n)
     in_path = np.bincount(ids, path.astype(float), n)
-    candidates = [i for i in range(n) if i != floor_id and area_below[i] > 0 and ok[ids == i].any()]
+    with_depth = np.bincount(ids, ok.astype(float), n) > 0
+    candidates = [i for i in range(n) if i != floor_id and area_below[i] > 0 and with_depth[i]]
     if not candidates:
         return False, [], 0, None
     order = np.argsort(ids, kind="stable")

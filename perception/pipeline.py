@@ -9,6 +9,7 @@ segments, floor, depth and obstacles at ``analysis_width``. Every pixel coordina
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 
 import cv2
@@ -72,6 +73,8 @@ class PerceptionConfig:
     max_forward_deg: float = 80.0
     #: RANSAC hypotheses per VP of the multi-scale pyramid's degraded images.
     pyramid_hypotheses: int = 200
+    #: Segment the image in a thread beside the edge VPs (the same result; one frame on two cores).
+    overlap: bool = True
     min_floor_for_depth_vp: float = 0.02
 
 
@@ -92,7 +95,10 @@ class Perception:
     depth: Depth
     verdicts: Verdicts
     labels: np.ndarray  #: (H, W) uint8 Label
-    timings: dict[str, float] = field(default_factory=dict)  #: seconds per module
+    #: Seconds the frame spent on each module, one after the other (they add up to the call's
+    #: time); with ``PerceptionConfig.overlap`` "segmentation" is only the wait for it after
+    #: the edge VPs, and the edge VPs share the cores with it.
+    timings: dict[str, float] = field(default_factory=dict)
 
 
 class Perceiver:
@@ -138,26 +144,36 @@ class Perceiver:
         scale = in_w / w
         focal = (hint.focal_px / scale) if hint.focal_px else None
         lap("resize")
-        edge = edge_vp(grey, focal / to_small if focal else None, cfg.edge_vp)
-        # Every horizontal VP lies on the horizon: the best-supported one near the image gives it
-        # (a VP far to the side has an unreliable row).
-        found = _scaled_vps(edge, to_small)
-        near = [(p, s) for p, s in found if abs(p[0] - w / 2) <= cfg.horizon_max_offset * w]
-        lap("edge_vp")
-        if hint.horizon_v is not None:
-            horizon, horizon_source = hint.horizon_v / scale, "hint"
-        elif near:
-            horizon, horizon_source = float(max(near, key=lambda x: x[1])[0][1]), "edge VP"
-        else:
-            horizon, horizon_source = cfg.default_horizon * h, "default"
-        scene = SceneHint(horizon_v=horizon, focal_px=focal or float(w), camera_height_m=hint.camera_height_m)
-        drive = None
-        if hint.depth_m is not None and hint.camera_height_m:
-            drive = cv2.resize(hint.depth_m.astype(np.float32), (w, h), interpolation=cv2.INTER_NEAREST)
-        depth = _with_drive_depth(self.depth.estimate(small, scene), drive)
-        lap("depth")
-        segments = self.segmenter.segment(small)
-        lap("segmentation")
+        # The segmentation needs nothing the edge VPs give: it runs beside them (and beside the
+        # pyramid's, whose lines need only the image), so one frame uses both cores.
+        with ThreadPoolExecutor(1, thread_name_prefix="segmentation") as background:
+            segmenting = background.submit(self.segmenter.segment, small) if cfg.overlap else None
+            edge = edge_vp(grey, focal / to_small if focal else None, cfg.edge_vp)
+            # Every horizontal VP lies on the horizon: the best-supported one near the image gives
+            # it (a VP far to the side has an unreliable row).
+            found = _scaled_vps(edge, to_small)
+            near = [(p, s) for p, s in found if abs(p[0] - w / 2) <= cfg.horizon_max_offset * w]
+            lap("edge_vp")
+            # The pyramid degrades the edge-size image (at the analysis size, 0.2x leaves 64 px
+            # across and its VPs are noise); fewer RANSAC hypotheses keep it affordable.
+            light = replace(cfg.edge_vp, hypotheses=cfg.pyramid_hypotheses)
+            degraded = [edge_vp(degrade(grey, s), focal / to_small if focal else None, light)
+                        for s in PYRAMID_SCALES[1:]]
+            lap("pyramid")
+            if hint.horizon_v is not None:
+                horizon, horizon_source = hint.horizon_v / scale, "hint"
+            elif near:
+                horizon, horizon_source = float(max(near, key=lambda x: x[1])[0][1]), "edge VP"
+            else:
+                horizon, horizon_source = cfg.default_horizon * h, "default"
+            scene = SceneHint(horizon_v=horizon, focal_px=focal or float(w), camera_height_m=hint.camera_height_m)
+            drive = None
+            if hint.depth_m is not None and hint.camera_height_m:
+                drive = cv2.resize(hint.depth_m.astype(np.float32), (w, h), interpolation=cv2.INTER_NEAREST)
+            depth = _with_drive_depth(self.depth.estimate(small, scene), drive)
+            lap("depth")
+            segments = segmenting.result() if segmenting else self.segmenter.segment(small)
+            lap("segmentation")
         evidence = None
         if hint.floor_evidence is not None:
             evidence = cv2.resize(hint.floor_evidence.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA)
@@ -178,12 +194,8 @@ class Perceiver:
         if fused is None:
             fused = np.array([w / 2.0, horizon])
         lap("fusion_vp")
-        # The pyramid degrades the edge-size image (at the analysis size, 0.2x leaves 64 px
-        # across and its VPs are noise); fewer RANSAC hypotheses keep it affordable.
         pyramid = [fused]
-        light = replace(cfg.edge_vp, hypotheses=cfg.pyramid_hypotheses)
-        for s in PYRAMID_SCALES[1:]:
-            e = edge_vp(degrade(grey, s), focal / to_small if focal else None, light)
+        for s, e in zip(PYRAMID_SCALES[1:], degraded):
             ahead = [(p, s) for p, s in _scaled_vps(e, to_small) if abs(p[0] - w / 2) <= reach]
             _, _, p, _ = self._fuse(ahead, degrade(depth_for_vp, s), row, (h, w))
             pyramid.append(p if p is not None else fused)

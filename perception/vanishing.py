@@ -107,12 +107,14 @@ def _ray_angle(v: np.ndarray) -> float:
     return float(np.arccos(abs(v[2]) / np.linalg.norm(v)))
 
 
-def _agreement(v: np.ndarray, direction: np.ndarray, mid: np.ndarray) -> np.ndarray:
-    """(K, N) sine of the angle between each segment and the line from its midpoint to each of
-    the K homogeneous VPs ``v`` (K, 3)."""
-    to_vp = v[:, None, :2] - mid[None] * v[:, None, 2:3]
-    cross = np.abs(direction[None, :, 0] * to_vp[..., 1] - direction[None, :, 1] * to_vp[..., 0])
-    return cross / (np.linalg.norm(to_vp, axis=2) + 1e-12)
+def _agrees(v: np.ndarray, direction: np.ndarray, mid: np.ndarray, sin_thr: float) -> np.ndarray:
+    """(K, N) bool: the sine of the angle between each of the N segments (unit ``direction``,
+    midpoint ``mid``) and the line from its midpoint to each of the K homogeneous VPs ``v``
+    (K, 3) is at most ``sin_thr`` (compared squared: this scores every RANSAC hypothesis)."""
+    tx = v[:, 0:1] - v[:, 2:3] * mid[:, 0]
+    ty = v[:, 1:2] - v[:, 2:3] * mid[:, 1]
+    cross = direction[:, 0] * ty - direction[:, 1] * tx
+    return cross * cross <= sin_thr * sin_thr * (tx * tx + ty * ty)
 
 
 def _ransac_vp(lines, direction, mid, length, available, cfg: EdgeVpConfig, rng
@@ -132,15 +134,15 @@ def _ransac_vp(lines, direction, mid, length, available, cfg: EdgeVpConfig, rng
     if not len(hyp):
         return None
     sin_thr = np.sin(np.radians(cfg.inlier_deg))
-    scores = ((_agreement(hyp, direction, mid) < sin_thr) & available) @ length
+    scores = (_agrees(hyp, direction, mid, sin_thr) & available) @ length
     v = hyp[int(np.argmax(scores))]
     for _ in range(3):  # refine: the VP closest to all inlier lines, weighted by length
-        inl = (_agreement(v[None], direction, mid)[0] < sin_thr) & available
+        inl = _agrees(v[None], direction, mid, sin_thr)[0] & available
         if inl.sum() < 2:
             return None
         wl = lines[inl] * np.sqrt(length[inl])[:, None]
         v = np.linalg.svd(wl, full_matrices=False)[2][-1]
-    inl = (_agreement(v[None], direction, mid)[0] < sin_thr) & available
+    inl = _agrees(v[None], direction, mid, sin_thr)[0] & available
     if inl.sum() < 3 or abs(v[2]) < 1e-6:
         return None
     return v, float(length[inl].sum()), inl

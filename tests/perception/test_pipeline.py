@@ -9,7 +9,7 @@ from perception.depth import SceneHint
 from perception.image import PerceptionError
 from perception.labels import Label
 from perception.overlay import draw_overlay
-from perception.pipeline import Perceiver
+from perception.pipeline import Perceiver, PerceptionConfig
 from synthetic import corridor  # tests/support/synthetic.py
 
 
@@ -33,6 +33,21 @@ def test_free_corridor_and_blocked_corridor(perceiver):
     assert (blocked.labels == Label.OBSTACLE).sum() > 0.5 * 90 * 60
     overlay = draw_overlay(corridor()[0], blocked)
     assert overlay.shape == (240, 320, 3) and overlay.dtype == np.uint8
+
+
+def test_segmenting_beside_the_edge_vps_gives_the_same_result(perceiver):
+    rgb = corridor(box=(250, 300, 430, 420))[0]
+    beside = perceiver(rgb, SceneHint(focal_px=500))
+    after = Perceiver(PerceptionConfig(overlap=False))(rgb, SceneHint(focal_px=500))
+    assert np.array_equal(beside.floor.masks, after.floor.masks) and np.array_equal(beside.labels, after.labels)
+    assert np.array_equal(beside.pyramid_vps, after.pyramid_vps) and beside.verdicts == after.verdicts
+    # What goes wrong in the segmentation's thread comes out of the call, as it would without it.
+    class Failing:
+        def segment(self, rgb):
+            raise PerceptionError("segmenter: out of memory")
+
+    with pytest.raises(PerceptionError, match="out of memory"):
+        Perceiver(segmenter=Failing())(rgb)
 
 
 @pytest.mark.parametrize("image, message", [
