@@ -211,7 +211,9 @@ COMBINATIONS: dict[str, Callable[[bool, bool, bool], bool]] = {
 def eval_obstacles(folder: Path, cfg: PerceptionConfig = PerceptionConfig(), *, stride: int = 1,
                    limit: int | None = None, progress=None) -> dict:
     """"Obstacle in the driving path" scores of the fused verdict, of each module and each pair
-    (pairs: obstacle when both say so), and of the fused verdict on sparse-obstacle frames."""
+    (pairs: obstacle when both say so), and of the fused verdict on sparse-obstacle frames; with
+    them, what calling every frame an obstacle scores (``always_obstacle``: F1 says little where
+    most frames hold one)."""
     data = read_labelled_images(folder, stride, limit)
     votes, per_image, secs = [], [], []
     for (path, _, r), truth, sp in zip(perceive_all([(p, data.focal_px) for p in data.paths], cfg,
@@ -235,7 +237,8 @@ def eval_obstacles(folder: Path, cfg: PerceptionConfig = PerceptionConfig(), *, 
     sparse_known = [s for s in data.sparse if s is not None]
     result = {"dataset": str(folder), "frames": len(per_image), **{k: v for k, v in per_module["fused"].items()
                                                                    if k != "frames"},
-              "per_module": per_module, "seconds_per_frame": float(np.mean(secs)), "per_image": per_image}
+              "per_module": per_module, "always_obstacle": score(np.ones(len(truth), bool)),
+              "seconds_per_frame": float(np.mean(secs)), "per_image": per_image}
     if sparse_known:
         sp = np.array([bool(s) for s in data.sparse])
         # Sparse-obstacle frames against the free frames (dense-obstacle frames left out), and
@@ -276,7 +279,7 @@ def format_vp(r: dict) -> str:
 def format_obstacles(r: dict) -> str:
     """:func:`eval_obstacles`'s figures: each module, each pair and the fusion (Table 5)."""
     rows = [f"{'modules':<18} {'P':>6} {'R':>6} {'acc':>6} {'F1':>6}"]
-    for name, x in r["per_module"].items():
+    for name, x in [*r["per_module"].items(), ("always obstacle", r["always_obstacle"])]:
         rows.append(f"{name:<18} {x['precision']:6.3f} {x['recall']:6.3f} {x['accuracy']:6.3f} {x['f1']:6.3f}")
     for key in ("sparse", "dense"):
         if key in r:

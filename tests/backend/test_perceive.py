@@ -89,7 +89,11 @@ def test_eval_obstacles_and_train_obstacles(small_drive, tmp_path, capsys):
     assert r["frames"] == 8 and {"precision", "recall", "accuracy", "f1", "seconds_per_frame"} <= set(r)
     assert set(r["per_module"]) == {"gap", "dispersion", "depth", "gap+dispersion", "gap+depth", "dispersion+depth",
                                     "fused"}
-    assert "fused" in capsys.readouterr().out
+    share = float(np.mean([x["obstacle"] for x in r["per_image"]]))
+    always = r["always_obstacle"]
+    assert always["accuracy"] == always["precision"] == pytest.approx(share) and always["recall"] == (share > 0)
+    printed = capsys.readouterr().out
+    assert "fused" in printed and "always obstacle" in printed
     b = tmp_path / "boundaries.json"
     assert main(["train-obstacles", str(small_drive / "v1"), str(small_drive / "v2"), "--out", str(b)]) == 0
     doc = json.loads(b.read_text())
