@@ -96,8 +96,8 @@ class Perception:
     verdicts: Verdicts
     labels: np.ndarray  #: (H, W) uint8 Label
     #: Seconds the frame spent on each module, one after the other (they add up to the call's
-    #: time); with ``PerceptionConfig.overlap`` "segmentation" is only the wait for it after
-    #: the edge VPs, and the edge VPs share the cores with it.
+    #: time); with ``PerceptionConfig.overlap`` "segmentation" is only what the frame still waited
+    #: for it after the edge VPs and the depth, which shared the cores with it.
     timings: dict[str, float] = field(default_factory=dict)
 
 
