@@ -39,6 +39,11 @@ class _Recording:
         return self.last
 
 
+def _upsample(mask: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """The (h, w) bool ``mask`` at (H, W) ``shape``, nearest neighbour (as ``eval floor`` does)."""
+    return cv2.resize(mask.astype(np.uint8), (shape[1], shape[0]), interpolation=cv2.INTER_NEAREST) > 0
+
+
 def _f1(pred: np.ndarray, truth: np.ndarray, keep: np.ndarray) -> float:
     tp, fp, fn = (pred & truth & keep).sum(), (pred & ~truth & keep).sum(), (~pred & truth & keep).sum()
     return scores(float(tp), float(fp), float(fn), 0.0)["f1"]
@@ -66,12 +71,9 @@ def main() -> None:
         small_truth = cv2.resize(truth.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST) > 0
         n = int(labels.max()) + 1
         share = np.bincount(labels.ravel(), small_truth.ravel(), n) / np.maximum(np.bincount(labels.ravel(), None, n), 1)
-
-        def full(mask: np.ndarray) -> np.ndarray:
-            return cv2.resize(mask.astype(np.uint8), (w0, h0), interpolation=cv2.INTER_NEAREST) > 0
-
-        groups[path.stem.rsplit("_f", 1)[0]].append((_f1(full(share[labels] > 0.5), truth, keep),
-                                                     _f1(full(r.floor.mask), truth, keep)))
+        oracle = _upsample(share[labels] > 0.5, (h0, w0))
+        groups[path.stem.rsplit("_f", 1)[0]].append((_f1(oracle, truth, keep),
+                                                     _f1(_upsample(r.floor.mask, (h0, w0)), truth, keep)))
     every = [x for v in groups.values() for x in v]
     result = {"images": len(every), "oracle_f1": float(np.mean([o for o, _ in every])),
               "floor_f1": float(np.mean([f for _, f in every])),
