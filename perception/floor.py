@@ -9,6 +9,8 @@ neighbour joins when the depth step across the shared boundary is small (a conti
 it looks floor-like enough, and either its colour is close to the seed floor's or it is close to
 the floor segment it touches across a weak edge (shading and reflections change gradually); a
 second pass adds neighbours clearly floor-coloured by the grown floor's own colour histogram.
+Last, the floor grows pixel by pixel into the connected pixels the likelihood calls floor (a
+segment that also held something else, or the far floor's reflections, stayed out whole).
 With the geometric depth backend the depth test is the floor plane's: it stops at the horizon.
 Inside a drive, multi-view evidence (a neighbour frame warped by the floor's homography)
 overrides the looks: segments that line up join, segments that do not never do.
@@ -65,6 +67,11 @@ class FloorConfig:
     evidence_share: float = 0.03
     evidence_floor: float = 0.75
     evidence_veto: float = 0.4
+    #: Last, the floor grows pixel by pixel into the pixels whose likelihood, smoothed over
+    #: ``grow_sigma`` pixels, is at least this, 4-connected to it, no farther than it reaches
+    #: (a segment that held floor and something else stayed out whole); None: no growth.
+    grow_likelihood: float | None = 0.6
+    grow_sigma: float = 2.0
     #: Non-floor holes inside the floor smaller than this share of the image are filled.
     fill_holes: float = 0.002
 
@@ -189,6 +196,12 @@ def detect_floor(rgb: np.ndarray, segments: Segments, depth: np.ndarray | None,
         ratio2 = _colour_log_ratio(lab, in_floor[segments.labels], horizon_v, segments)
         grow(lambda nb, src, edge: -float(ratio2[nb]) if ratio2[nb] >= cfg.second_pass_log_ratio else None)
     mask = in_floor[segments.labels]
+    if likelihood is not None and cfg.grow_likelihood is not None:
+        # Never into pixels of unknown depth (as segments) or that a neighbour frame says are not floor.
+        barred = np.zeros((h, w), bool) if depth is None else ~(np.isfinite(depth) & (depth > 0))
+        if evidence is not None:
+            barred |= evidence < -0.3
+        mask = _grow_into_likely(mask, likelihood, top, barred, cfg)
     mask = _fill_small_holes(mask, cfg.fill_holes * h * w)
     merged = [int(i) for i in np.flatnonzero(in_floor)]
     floor_id = segments.count
@@ -236,6 +249,23 @@ def _split_at_roi(segments: Segments, likelihood: np.ndarray, roi: tuple[int, in
     target = np.where(size < cfg.split_min_share * h * w, largest[parent], np.arange(len(size)))
     _, compact = np.unique(target[pieces], return_inverse=True)
     return Segments(compact.reshape(h, w).astype(np.int32))
+
+
+def _grow_into_likely(floor: np.ndarray, likelihood: np.ndarray, top: int, barred: np.ndarray,
+                      cfg: FloorConfig) -> np.ndarray:
+    """The (H, W) bool ``floor`` with the pixels whose smoothed (H, W) ``likelihood`` reaches
+    ``cfg.grow_likelihood`` and that connect to it through such pixels, none of them ``barred``
+    ((H, W) bool), none above row ``top`` or farther than the floor reaches (its top row): the
+    likelihood learnt the floor in front, and is least sure far away."""
+    likely = cv2.GaussianBlur(likelihood, (0, 0), cfg.grow_sigma) >= cfg.grow_likelihood
+    rows = np.flatnonzero(floor.any(axis=1))
+    likely[:max(top, int(rows[0]) if len(rows) else top)] = False
+    likely &= ~barred
+    parts = label(likely | floor, connectivity=1)
+    keep = np.zeros(parts.max() + 1, bool)
+    keep[parts[floor]] = True
+    keep[0] = False
+    return keep[parts]
 
 
 def _rows_above(horizon_v: float | None, h: int) -> int | None:

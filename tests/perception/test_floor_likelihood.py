@@ -77,3 +77,24 @@ def test_the_split_cuts_only_segments_at_the_roi_and_keeps_specks_with_their_seg
     assert len(np.unique(out)) == 3
     assert len(np.unique(out[:HORIZON])) == 1 and out[0, 0] not in out[HORIZON:]
     assert out[65, 25] != out[100, 80] and out[64, 124] == out[100, 80]
+
+
+def test_the_floor_grows_into_connected_likely_pixels_no_farther_than_it_reaches():
+    from perception.floor import _grow_into_likely
+
+    floor = np.zeros((H, W), bool)
+    floor[70:, 60:100] = True  # the merged floor: its top row is 70
+    likelihood = np.zeros((H, W), np.float32)
+    likelihood[floor] = 1.0
+    likelihood[50:, 20:60] = 1.0  # floor-like beside it, from row 50 down ...
+    likelihood[90:, 130:150] = 1.0  # ... and an island, not connected
+    likelihood[100:, 100:120] = 1.0  # connected, but a neighbour frame says it is no floor
+    barred = np.zeros((H, W), bool)
+    barred[100:, 100:120] = True
+    grown = _grow_into_likely(floor, likelihood, HORIZON, barred, FloorConfig())
+    assert grown[floor].all()
+    assert grown[75:, 25:55].all()  # beside the floor, below its top row
+    assert not grown[:68].any()  # never farther than the floor reached
+    assert not grown[90:, 130:150].any() and not grown[105:, 105:115].any()
+    none = _grow_into_likely(floor, likelihood, HORIZON, barred, replace(FloorConfig(), grow_likelihood=1.1))
+    assert np.array_equal(none, floor)
