@@ -74,9 +74,7 @@ def eval_floor(folder: Path, cfg: PerceptionConfig = PerceptionConfig(), *, stri
     t0 = time.perf_counter()
     for path, (h0, w0), r in perceive_all([(p, None) for p in images], cfg, progress=progress):
         name = path.stem
-        truth = _read_mask(folder / "masks" / f"{name}.png", (h0, w0))
-        ig_path = folder / "ignore_masks" / f"{name}.png"
-        ignore = _read_mask(ig_path, (h0, w0)) if ig_path.exists() else np.zeros((h0, w0), bool)
+        truth, ignore = read_floor_truth(folder, name, (h0, w0))
         pred = cv2.resize(r.floor.mask.astype(np.uint8), (w0, h0), interpolation=cv2.INTER_NEAREST) > 0
         masks = cv2.resize(r.floor.masks, (w0, h0), interpolation=cv2.INTER_NEAREST)
         k = ~ignore
@@ -84,7 +82,7 @@ def eval_floor(folder: Path, cfg: PerceptionConfig = PerceptionConfig(), *, stri
              "fn": float((~pred & truth & k).sum()), "tn": float((~pred & ~truth & k).sum())}
         for key, v in c.items():
             pooled[key] += v
-        row = {"image": path.name, "group": name.rsplit("_f", 1)[0], **scores(c["tp"], c["fp"], c["fn"], c["tn"]),
+        row = {"image": path.name, "group": scene_group(name), **scores(c["tp"], c["fp"], c["fn"], c["tn"]),
                **floor_diagnostics(masks, truth, ignore), "seconds": sum(r.timings.values())}
         per_image.append(row)
     keys = ("precision", "recall", "accuracy", "f1", "iou", "fragmentation", "max_ratio", "mask_dispersion")
@@ -100,6 +98,19 @@ def eval_floor(folder: Path, cfg: PerceptionConfig = PerceptionConfig(), *, stri
             "per_group": {g: {"images": len(rows), **mean(rows)} for g, rows in sorted(groups.items())},
             "seconds_per_image": float(np.mean([x["seconds"] for x in per_image])),
             "wall_seconds_per_image": (time.perf_counter() - t0) / len(per_image), "per_image": per_image}
+
+
+def scene_group(name: str) -> str:
+    """The scene group of a floor dataset's image name: the name without its ``_fNNNNNN``."""
+    return name.rsplit("_f", 1)[0]
+
+
+def read_floor_truth(folder: Path, name: str, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """(H, W) bool true floor and ignored pixels (none without an ignore mask) of image ``name``
+    of a floor dataset, checked against its image's (H, W) ``shape``."""
+    ignore = folder / "ignore_masks" / f"{name}.png"
+    return (_read_mask(folder / "masks" / f"{name}.png", shape),
+            _read_mask(ignore, shape) if ignore.exists() else np.zeros(shape, bool))
 
 
 def _read_mask(path: Path, shape: tuple[int, int]) -> np.ndarray:

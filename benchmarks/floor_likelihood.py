@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 from sklearn.metrics import roc_auc_score
 
-from backend.evaluate_perception import perceive_all
+from backend.evaluate_perception import perceive_all, scene_group
 from perception.pipeline import PerceptionConfig
 from reconstruction.frames import IMAGE_SUFFIXES
 
@@ -53,7 +53,7 @@ def main() -> None:
         if t.all() or not t.any():
             left_out += 1
             continue
-        groups[path.stem.rsplit("_f", 1)[0]].append(float(roc_auc_score(t, like[scored])))  # as eval floor
+        groups[scene_group(path.stem)].append(float(roc_auc_score(t, like[scored])))
     every = [a for v in groups.values() for a in v]
     result = {"images": len(every), "left_out": left_out, "auc": float(np.mean(every)),
               "per_group": {g: {"images": len(v), "auc": float(np.mean(v))} for g, v in sorted(groups.items())}}

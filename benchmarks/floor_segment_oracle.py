@@ -20,7 +20,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from backend.evaluate_perception import scores
+from backend.evaluate_perception import read_floor_truth, scene_group, scores
 from perception.backends import load_segmenter
 from perception.pipeline import Perceiver, PerceptionConfig
 from perception.segmentation import Segments
@@ -62,17 +62,15 @@ def main() -> None:
         bgr = cv2.imread(str(path))
         r = perceive(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), what=str(path))
         h0, w0 = bgr.shape[:2]
-        truth = cv2.imread(str(args.dataset / "masks" / f"{path.stem}.png"), cv2.IMREAD_GRAYSCALE) > 127
-        ignore_path = args.dataset / "ignore_masks" / f"{path.stem}.png"
-        keep = ~(cv2.imread(str(ignore_path), cv2.IMREAD_GRAYSCALE) > 127) if ignore_path.exists() else \
-            np.ones((h0, w0), bool)
+        truth, ignore = read_floor_truth(args.dataset, path.stem, (h0, w0))
+        keep = ~ignore
         labels = segmenter.last.labels
         h, w = labels.shape
         small_truth = cv2.resize(truth.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST) > 0
         n = int(labels.max()) + 1
         share = np.bincount(labels.ravel(), small_truth.ravel(), n) / np.maximum(np.bincount(labels.ravel(), None, n), 1)
         oracle = _upsample(share[labels] > 0.5, (h0, w0))
-        groups[path.stem.rsplit("_f", 1)[0]].append((_f1(oracle, truth, keep),
+        groups[scene_group(path.stem)].append((_f1(oracle, truth, keep),
                                                      _f1(_upsample(r.floor.mask, (h0, w0)), truth, keep)))
     every = [x for v in groups.values() for x in v]
     result = {"images": len(every), "oracle_f1": float(np.mean([o for o, _ in every])),
