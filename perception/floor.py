@@ -28,6 +28,9 @@ from skimage.measure import label
 from perception.floor_likelihood import LikelihoodConfig, floor_likelihood
 from perception.segmentation import Segments
 
+#: Multi-view floor evidence beyond ± this says something (floor, or not floor); nearer 0 it is none.
+_EVIDENCE = 0.3
+
 
 @dataclass(frozen=True)
 class FloorConfig:
@@ -140,13 +143,13 @@ def detect_floor(rgb: np.ndarray, segments: Segments, depth: np.ndarray | None,
     grad = np.hypot(cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3)) / 4
     areas = segments.areas()
     pairs, _, strength, step = segments.boundaries(grad, depth)
-    known = np.ones(segments.count, bool) if depth is None else \
-        segments.mean(np.isfinite(depth) & (depth > 0))[:, 0] >= cfg.depth_known
+    has_depth = np.ones((h, w), bool) if depth is None else np.isfinite(depth) & (depth > 0)
+    known = segments.mean(has_depth)[:, 0] >= cfg.depth_known
     says_floor = np.zeros(segments.count, bool)
     says_not = np.zeros(segments.count, bool)
     if evidence is not None:
-        has = segments.mean(np.abs(evidence) > 0.3)[:, 0]
-        consistent = segments.mean(np.where(np.abs(evidence) > 0.3, evidence > 0.3, np.nan))[:, 0]
+        has = segments.mean(np.abs(evidence) > _EVIDENCE)[:, 0]
+        consistent = segments.mean(np.where(np.abs(evidence) > _EVIDENCE, evidence > _EVIDENCE, np.nan))[:, 0]
         enough = has >= cfg.evidence_share
         says_floor = enough & (np.nan_to_num(consistent) >= cfg.evidence_floor)
         says_not = enough & (np.nan_to_num(consistent) < cfg.evidence_veto)
@@ -198,9 +201,9 @@ def detect_floor(rgb: np.ndarray, segments: Segments, depth: np.ndarray | None,
     mask = in_floor[segments.labels]
     if likelihood is not None and cfg.grow_likelihood is not None:
         # Never into pixels of unknown depth (as segments) or that a neighbour frame says are not floor.
-        barred = np.zeros((h, w), bool) if depth is None else ~(np.isfinite(depth) & (depth > 0))
+        barred = ~has_depth
         if evidence is not None:
-            barred |= evidence < -0.3
+            barred |= evidence < -_EVIDENCE
         mask = _grow_into_likely(mask, likelihood, top, barred, cfg)
     mask = _fill_small_holes(mask, cfg.fill_holes * h * w)
     merged = [int(i) for i in np.flatnonzero(in_floor)]
