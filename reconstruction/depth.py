@@ -164,7 +164,7 @@ def _zncc(ref: np.ndarray, mu_r: np.ndarray, var_r: np.ndarray, warped: np.ndarr
     neighbour ``warped`` onto it, -1 where it fell off the neighbour: NaN where the window
     leaves the neighbour. (Not NaN pixels in the box filters: their running sums would carry a
     NaN along the whole row.)"""
-    seen = _box((warped >= 0).astype(np.float32), k) > 0.999
+    seen = cv2.erode((warped >= 0).astype(np.uint8), np.ones((k, k), np.uint8)) > 0  # the whole window
     mu_w = _box(warped, k)
     var_w = _box(warped * warped, k) - mu_w * mu_w
     cov = _box(ref * warped, k) - mu_r * mu_w
@@ -172,20 +172,24 @@ def _zncc(ref: np.ndarray, mu_r: np.ndarray, var_r: np.ndarray, warped: np.ndarr
 
 
 def _best_of(scores: np.ndarray, need: int) -> np.ndarray:
-    """(H, W) mean of the best ``need`` of (N, H, W) neighbour scores that see the pixel, by
-    repeated max (a sort along the neighbours took a third of the sweep); where fewer see it,
-    the mean of those that do (the edges of a drive's first frame are seen by one neighbour at
-    most), NaN where none does."""
-    filled = np.where(np.isnan(scores), -np.inf, scores)
+    """(H, W) mean of the best ``need`` of (N, H, W) neighbour scores that see the pixel; where
+    fewer see it, the mean of those that do (the edges of a drive's first frame are seen by one
+    neighbour at most), NaN where none does. The best ``need`` are kept per pixel by inserting
+    each neighbour's score into a descending list with elementwise max / min (arg-max passes
+    along the neighbours took 70 % of the sweep)."""
+    best = np.full((need, *scores.shape[1:]), -np.inf, np.float32)
+    for score in scores:
+        carry = np.where(np.isnan(score), -np.inf, score)
+        for k in range(need):
+            higher = np.maximum(best[k], carry)
+            np.minimum(best[k], carry, out=carry)
+            best[k] = higher
     total = np.zeros(scores.shape[1:], np.float32)
     count = np.zeros(scores.shape[1:], np.float32)
-    for _ in range(need):
-        best = filled.argmax(axis=0)[None]
-        value = np.take_along_axis(filled, best, 0)[0]
+    for value in best:
         seen = np.isfinite(value)
         total += np.where(seen, value, 0)
         count += seen
-        np.put_along_axis(filled, best, -np.inf, 0)
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(count > 0, total / count, np.nan).astype(np.float32)
 
@@ -440,22 +444,20 @@ def fill_planar(depth: np.ndarray, confidence: np.ndarray, rgb: np.ndarray, K: n
                 continue
         if len(ok) < cfg.plane_min_valid * len(px):
             continue
-        best_n, best_count = None, 0
-        for _ in range(cfg.plane_iterations):
-            a, b, c = X[rng.choice(len(X), 3, replace=False)]
-            n = np.cross(b - a, c - a)
-            norm = np.linalg.norm(n)
-            if norm < 1e-9:
-                continue
-            n /= norm
-            d = n @ a
-            count = int(np.sum(np.abs(X @ n - d) <= cfg.plane_tol * X[:, 2]))
-            if count > best_count:
-                best_n, best_count = (n, d), count
-        if best_n is None or best_count < need:
+        # All hypotheses at once: planes through random point triples, scored by their inliers.
+        a, b, c = X[np.stack([rng.choice(len(X), 3, replace=False) for _ in range(cfg.plane_iterations)])
+                    ].transpose(1, 0, 2)
+        normals = np.cross(b - a, c - a)
+        norm = np.linalg.norm(normals, axis=1)
+        normals /= np.where(norm < 1e-9, 1.0, norm)[:, None]
+        d = np.einsum("ij,ij->i", normals, a)
+        counts = np.sum(np.abs(X @ normals.T - d) <= cfg.plane_tol * X[:, 2:3], axis=0)
+        counts[norm < 1e-9] = 0  # degenerate triples
+        best = int(np.argmax(counts))
+        if counts[best] == 0 or counts[best] < need:
             continue
-        n, d = best_n
-        inl = np.abs(X @ n - d) <= cfg.plane_tol * X[:, 2]
+        best_count = int(counts[best])
+        inl = np.abs(X @ normals[best] - d[best]) <= cfg.plane_tol * X[:, 2]
         c0 = X[inl].mean(axis=0)
         n = np.linalg.svd(X[inl] - c0, full_matrices=False)[2][2]
         _fill(out, conf, px[~valid.ravel()[px]], rays, (n, float(n @ c0)), X, best_count, cfg)
