@@ -53,7 +53,16 @@ def write_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray, normals: np.ndarray,
         f = np.empty(len(faces), dtype=[("vertex_indices", "i4", (3,))])
         f["vertex_indices"] = faces
         elements.append(PlyElement.describe(f, "face"))
-    PlyData(elements, text=False, byte_order="<", comments=comments or []).write(str(path))
+    ply = PlyData(elements, text=False, byte_order="<", comments=comments or [])
+    with open(path, "wb") as out:
+        out.write(ply.header.encode("ascii") + b"\n")
+        out.write(v.astype(ply["vertex"].dtype("<"), copy=False).tobytes())
+        if faces is not None:
+            # plyfile writes list properties one row at a time (40 s for the demo's 3.7 M
+            # triangles); each triangle's bytes are its count (uchar 3) and three int32s.
+            tri = np.empty(len(faces), dtype=[("n", "u1"), ("i", "<i4", (3,))])
+            tri["n"], tri["i"] = 3, faces
+            out.write(tri.tobytes())
 
 
 def read_ply(path: Path) -> PlyMap:
