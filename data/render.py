@@ -87,7 +87,7 @@ class SiteRenderer:
             obj = self.objects[index]
             p, n = points[sel], normals[sel]
             # Face the normal towards the camera (thin parts are seen from both sides).
-            n = np.where((np.sum(n * view[sel], axis=1) > 0)[:, None], -n, n)
+            n = np.where((_dot(n, view[sel]) > 0)[:, None], -n, n)
             u, v = _triplanar(p, n)
             albedo = material_color(obj.material, u, v, self.noise, salt=index)
             rgb[sel] = self._shade(albedo, p, n, view[sel], obj.material)
@@ -114,20 +114,26 @@ class SiteRenderer:
         strength, shininess = GLOSS.get(material, (0.0, 1.0))
         for light in self.lights:
             to_light = light[None, :] - p
-            dist2 = np.sum(to_light * to_light, axis=1)
+            dist2 = _dot(to_light, to_light)
             l = to_light / np.sqrt(dist2)[:, None]
             falloff = 4.0 / (4.0 + dist2)
-            diffuse += 0.45 * np.maximum(0, np.sum(n * l, axis=1)) * falloff
+            diffuse += 0.45 * np.maximum(0, _dot(n, l)) * falloff
             if strength > 0:
                 half = l - view
-                half /= np.linalg.norm(half, axis=1, keepdims=True)
+                half /= np.sqrt(_dot(half, half))[:, None]
                 # Highlights are not dimmed with distance as much as diffuse light: a polished
                 # floor mirrors lights far down the corridor.
-                specular += strength * np.maximum(0, np.sum(n * half, axis=1)) ** shininess * np.sqrt(falloff)
+                specular += strength * np.maximum(0, _dot(n, half)) ** shininess * np.sqrt(falloff)
         if strength > 0:
-            cos_view = np.abs(np.sum(n * view, axis=1))
+            cos_view = np.abs(_dot(n, view))
             specular += strength * 0.25 * (0.04 + 0.96 * (1 - cos_view) ** 5)
         return albedo * diffuse[:, None] + specular[:, None]
+
+
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(N,) row-wise dot products of (N, 3) arrays, summed in ``np.sum``'s order (the same
+    values) without its slow reduction over a length-3 axis."""
+    return a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2]
 
 
 def _triplanar(p: np.ndarray, n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
