@@ -157,10 +157,11 @@ def test_a_polyline_drawn_with_scene_clicks_persists(ui, ui_factory, viewer_ws):
     other = ui_factory()  # a second browser (its own context: its own storage and camera)
     assert [a.title for a in other.session.annotate.annotations] == ["blocked route by the door"]
     other.canvas_pixels("12-second-browser")
-    # A change made elsewhere (another browser, another process) reaches it within a second.
+    # A change made elsewhere (another browser, another process) reaches it by the store poll
+    # (every second): within 3 s, a margin for a loaded machine (1.5 s failed once beside evaluations).
     save_annotation(viewer_ws, "demo", "v1", Annotation(kind="measurement", points=[[0, 0, 0], [1, 0, 0]],
                                                           title="door width", author="other"))
-    wait_for(lambda: len(other.session.annotate.annotations) == 2, 1.5, "the new annotation in the other browser")
+    wait_for(lambda: len(other.session.annotate.annotations) == 2, 3.0, "the new annotation in the other browser")
 
 
 def test_glb_download_loads_in_trimesh(ui, tmp_path):
