@@ -453,14 +453,13 @@ def fill_planar(depth: np.ndarray, confidence: np.ndarray, rgb: np.ndarray, K: n
         d = np.einsum("ij,ij->i", normals, a)
         counts = np.sum(np.abs(X @ normals.T - d) <= cfg.plane_tol * X[:, 2:3], axis=0)
         counts[norm < 1e-9] = 0  # degenerate triples
-        best = int(np.argmax(counts))
-        if counts[best] == 0 or counts[best] < need:
+        best = int(np.argmax(counts))  # the first hypothesis with the most inliers
+        if counts[best] < need:
             continue
-        best_count = int(counts[best])
         inl = np.abs(X @ normals[best] - d[best]) <= cfg.plane_tol * X[:, 2]
         c0 = X[inl].mean(axis=0)
         n = np.linalg.svd(X[inl] - c0, full_matrices=False)[2][2]
-        _fill(out, conf, px[~valid.ravel()[px]], rays, (n, float(n @ c0)), X, best_count, cfg)
+        _fill(out, conf, px[~valid.ravel()[px]], rays, (n, float(n @ c0)), X, int(counts[best]), cfg)
     return out.astype(np.float32), conf.astype(np.float32)
 
 
