@@ -144,3 +144,19 @@ def test_holes_on_the_floor_are_filled_with_the_floor_itself(small_drive):
     share_fit, err_fit = error(fill_planar(holed, conf, rgb, K, cfg)[0])
     share_floor, err_floor = error(fill_planar(holed, conf, rgb, K, cfg, pose)[0])
     assert share_floor >= share_fit > 0.5 and err_floor < 0.0005 and err_floor < 0.5 * err_fit
+
+
+def test_best_of_averages_the_best_neighbours_that_see_each_pixel():
+    from reconstruction.depth import _best_of
+
+    nan = np.nan
+    # Four neighbours' scores at four pixels: all see; one does not; only one sees; none sees.
+    scores = np.array([[0.2, nan, nan, nan],
+                       [0.9, 0.4, 0.7, nan],
+                       [0.5, 0.8, nan, nan],
+                       [0.7, 0.1, nan, nan]], np.float32)[:, None, :]
+    got = _best_of(scores, 2)[0]
+    np.testing.assert_allclose(got[:3], [0.8, 0.6, 0.7], rtol=1e-6)
+    assert np.isnan(got[3])
+    np.testing.assert_allclose(_best_of(scores, 1)[0, :3], [0.9, 0.8, 0.7], rtol=1e-6)
+    np.testing.assert_allclose(_best_of(scores, 4)[0, :3], [0.575, 1.3 / 3, 0.7], rtol=1e-6)
