@@ -98,6 +98,10 @@ def test_eval_obstacles_and_train_obstacles(small_drive, tmp_path, capsys):
     assert main(["train-obstacles", str(small_drive / "v1"), str(small_drive / "v2"), "--out", str(b)]) == 0
     doc = json.loads(b.read_text())
     assert doc["provenance"]["frames"] == 96 and doc["gap"]["weight"] != 0 and "train-obstacles" in doc["gap"]["source"]
+    printed = capsys.readouterr().out
+    for name in ("gap", "dispersion"):  # the printed rule names the side of the boundary that says "obstacle"
+        side = ">" if doc[name]["weight"] > 0 else "<"
+        assert f"obstacle when x {side} {-doc[name]['bias'] / doc[name]['weight']:.4f}" in printed
     assert main(["train-obstacles", str(small_drive / "v1"), "--out", str(b)]) == 2  # exists, not replaced
     assert "pass --force" in capsys.readouterr().err
     assert main(["eval", "obstacles", str(small_drive / "v1"), "--limit", "4", "--boundaries", str(b)]) == 0
