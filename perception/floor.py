@@ -266,8 +266,7 @@ def _grow_into_likely(floor: np.ndarray, likelihood: np.ndarray, top: int, barre
     likely &= ~barred
     parts = label(likely | floor, connectivity=1)
     keep = np.zeros(parts.max() + 1, bool)
-    keep[parts[floor]] = True
-    keep[0] = False
+    keep[parts[floor]] = True  # floor pixels are never background (0): it stays False
     return keep[parts]
 
 
