@@ -2,6 +2,10 @@
 
 Workers are spawned, not forked: a fork of a process that runs pycolmap or onnxruntime threads
 can deadlock (it did, in the test suite). Job functions must be module-level (picklable).
+
+A worker's initializer that raises (a model file missing or unreadable) would break the pool
+with no message but a worker's traceback; its exception is kept instead and raised by every
+job, so the caller gets the error itself, as it would from one process.
 """
 
 from __future__ import annotations
@@ -10,17 +14,29 @@ import multiprocessing
 import os
 from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor
+from functools import partial
 from typing import Any
 
 import cv2
 
 _SPAWN = multiprocessing.get_context("spawn")
+_init_error: Exception | None = None  #: what this worker's initializer raised
 
 
 def _single_threaded(init: Callable[..., None] | None, args: tuple) -> None:
+    global _init_error
     cv2.setNumThreads(1)  # one process per core already
     if init is not None:
-        init(*args)
+        try:
+            init(*args)
+        except Exception as exc:  # raised by each job instead (module doc)
+            _init_error = exc
+
+
+def _job(fn: Callable[[Any], Any], job: Any) -> Any:
+    if _init_error is not None:
+        raise _init_error
+    return fn(job)
 
 
 def process_map(fn: Callable[[Any], Any], jobs: list, workers: int = 0,
@@ -38,7 +54,7 @@ def process_map(fn: Callable[[Any], Any], jobs: list, workers: int = 0,
     else:
         pool = ProcessPoolExecutor(workers, mp_context=_SPAWN, initializer=_single_threaded,
                                    initargs=(initializer, initargs))
-        results = pool.map(fn, jobs)
+        results = pool.map(partial(_job, fn), jobs)
     try:
         for i, r in enumerate(results):
             if progress:

@@ -107,6 +107,29 @@ def test_eval_obstacles_and_train_obstacles(small_drive, tmp_path, capsys):
     assert main(["eval", "obstacles", str(small_drive / "v1"), "--limit", "4", "--boundaries", str(b)]) == 0
 
 
+def test_a_missing_or_broken_model_file_is_named_not_a_broken_worker_pool(tmp_path, capsys):
+    """The backends load in the worker processes; what they raise reaches the user as it would
+    from one process (it used to kill the pool: a BrokenProcessPool traceback)."""
+    from synthetic import corridor  # tests/support/synthetic.py
+
+    for sub in ("images", "masks"):
+        (tmp_path / "floor" / sub).mkdir(parents=True)
+    rgb, mask = corridor(vp=(330.0, 210.0), seed=0)
+    cv2.imwrite(str(tmp_path / "floor" / "images" / "hall_01_f000000.jpg"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    cv2.imwrite(str(tmp_path / "floor" / "masks" / "hall_01_f000000.png"), mask.astype(np.uint8) * 255)
+    broken = tmp_path / "broken.onnx"
+    broken.write_text("not a model")
+    floor = str(tmp_path / "floor")
+    for args, message in [(["--segmentation", "sam-onnx"], "needs an encoder and a decoder ONNX file"),
+                          (["--depth", "depth-anything-v2", "--depth-model", str(tmp_path / "none.onnx")],
+                           "none.onnx: model file not found"),
+                          (["--depth", "depth-anything-v2", "--depth-model", str(broken)],
+                           "broken.onnx: not a usable ONNX model")]:
+        assert main(["eval", "floor", floor, *args]) == 2
+        err = capsys.readouterr().err
+        assert message in err and "Traceback" not in err
+
+
 def test_eval_floor_and_vp_on_synthetic_datasets(tmp_path, capsys):
     from synthetic import corridor  # tests/support/synthetic.py
 
