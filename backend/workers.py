@@ -29,7 +29,7 @@ def _single_threaded(init: Callable[..., None] | None, args: tuple) -> None:
     if init is not None:
         try:
             init(*args)
-        except Exception as exc:  # raised by each job instead (module doc)
+        except Exception as exc:  # noqa: BLE001 -- raised by each job instead (module doc)
             _init_error = exc
 
 
