@@ -126,12 +126,8 @@ def eval_vp(folder: Path, cfg: PerceptionConfig = PerceptionConfig(), *, stride:
             progress=None) -> dict:
     """Angular error (degrees, through K) of the fused forward VP and of the edge-only and
     depth-only VPs (Table 4's ablation) to the nearest ground-truth VP, York Urban style."""
-    gt_path = folder / "ground_truth.json"
-    if not gt_path.exists():
-        raise MapreviewError(f"{gt_path}: missing (a VP dataset has ground_truth.json and images/)")
-    gt = json.loads(gt_path.read_text())
-    K = np.asarray(gt["K"], float)
-    names = _select(sorted(gt["images"]), stride, limit)
+    K, truth = read_vp_truth(folder / "ground_truth.json")
+    names = _select(sorted(truth), stride, limit)
     paths = []
     for n in names:
         found = [p for p in (folder / "images").glob(f"{n}.*") if p.suffix.lower() in IMAGE_SUFFIXES]
@@ -141,7 +137,7 @@ def eval_vp(folder: Path, cfg: PerceptionConfig = PerceptionConfig(), *, stride:
     errors: dict[str, list[float]] = {"fused": [], "edge": [], "depth": []}
     per_image, secs = [], []
     for (path, (h0, w0), r), n in zip(perceive_all([(p, K[0, 0]) for p in paths], cfg, progress=progress), names):
-        dirs = np.asarray(gt["images"][n]["vp_directions_cam_yup"], float)
+        dirs = truth[n]
         row = {"image": path.name}
         for kind, pt in (("fused", r.fused_vp), ("edge", r.edge_vp), ("depth", r.depth_vp)):
             e = 90.0 if pt is None else vp_angular_error(np.asarray(pt) * r.scale, K, dirs)
@@ -158,6 +154,31 @@ def eval_vp(folder: Path, cfg: PerceptionConfig = PerceptionConfig(), *, stride:
     return {"dataset": str(folder), "images": len(names), **summary(errors["fused"]),
             "per_method": {k: summary(v) for k, v in errors.items()},
             "seconds_per_image": float(np.mean(secs)), "per_image": per_image}
+
+
+def read_vp_truth(path: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """A York Urban style ``ground_truth.json``: K (3, 3) pixels, and per image name its (N, 3)
+    ground-truth VP directions (camera frame, y up).
+
+    Raises:
+        MapreviewError: naming the file and what is wrong with it.
+    """
+    if not path.exists():
+        raise MapreviewError(f"{path}: missing (a VP dataset has ground_truth.json and images/)")
+    form = '{"K": 3x3, "images": {NAME: {"vp_directions_cam_yup": [[x, y, z], ...]}}}'
+    try:
+        gt = json.loads(path.read_text())
+        K = np.asarray(gt["K"], float)
+        images = gt["images"]
+        truth = {str(n): np.asarray(v["vp_directions_cam_yup"], float) for n, v in images.items()}
+    except (ValueError, KeyError, TypeError, AttributeError) as exc:
+        raise MapreviewError(f"{path}: not a VP ground truth {form} ({type(exc).__name__}: {exc})") from None
+    if K.shape != (3, 3):
+        raise MapreviewError(f"{path}: K is {list(K.shape)}, not 3x3")
+    for n, d in truth.items():
+        if d.ndim != 2 or d.shape[1] != 3 or not len(d):
+            raise MapreviewError(f"{path}: {n}: vp_directions_cam_yup is {list(d.shape)}, not N x 3")
+    return K, truth
 
 
 def vp_angular_error(vp_px: np.ndarray, K: np.ndarray, directions_yup: np.ndarray) -> float:

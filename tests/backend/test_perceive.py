@@ -177,3 +177,11 @@ def test_eval_floor_and_vp_on_synthetic_datasets(tmp_path, capsys):
     assert main(["eval", "obstacles", str(tmp_path / "bad")]) == 2
     err = capsys.readouterr().err
     assert "x.png: cannot decode image" in err and "Traceback" not in err
+    (york / "ground_truth.json").write_text(json.dumps({"K": gt["K"]}))
+    assert main(["eval", "vp", str(york)]) == 2
+    err = capsys.readouterr().err
+    assert "ground_truth.json: not a VP ground truth" in err and "KeyError: 'images'" in err
+    gt["images"]["hall_01_f000000"]["vp_directions_cam_yup"] = [1.0, 0.0, 0.0]
+    (york / "ground_truth.json").write_text(json.dumps(gt))
+    assert main(["eval", "vp", str(york)]) == 2
+    assert "hall_01_f000000: vp_directions_cam_yup is [3], not N x 3" in capsys.readouterr().err
