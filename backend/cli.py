@@ -257,8 +257,7 @@ def cmd_train_obstacles(args: argparse.Namespace) -> int:
             pred = np.array([boundary.decide(v) for v in xs[name]])
             f1 = scores(float((pred & y).sum()), float((pred & ~y).sum()), float((~pred & y).sum()), 0.0)["f1"]
             report[f"{name}_{label}_f1"] = f1
-        side = ">" if b.weight > 0 else "<"  # the side of the boundary that says "obstacle"
-        print(f"{name:<10} boundary {b.weight:+.4f}·x {b.bias:+.4f} (obstacle when x {side} {b.threshold:.4f}); training F1 "
+        print(f"{name:<10} boundary {b.weight:+.4f}·x {b.bias:+.4f} (obstacle when {b.rule}); training F1 "
               f"{report[name + '_before_f1']:.3f} with {old.source or 'the old boundary'} -> "
               f"{report[name + '_after_f1']:.3f}")
     out = Path(args.out) if args.out else Workspace.resolve(args.workspace).root / "obstacle-boundaries.json"

@@ -16,6 +16,7 @@ import numpy as np
 from backend.errors import MapreviewError
 from backend.plyio import PlyMap, read_ply
 from backend.workspace import Workspace
+from perception.obstacles import LinearBoundary
 from reconstruction.sfm import camera_matrix
 
 #: The obstacle modules, in the order the paper fuses them.
@@ -60,7 +61,7 @@ class MapView:
     seen_frames: np.ndarray  #: frame indices
     sparse_xyz: np.ndarray  #: (P, 3) float32, metres
     sparse_rgb: np.ndarray  #: (P, 3) uint8
-    boundaries: dict[str, dict]  #: module -> {"weight", "bias", "threshold", "source"}
+    boundaries: dict[str, dict]  #: module -> {"weight", "bias", "threshold", "rule", "source"}
     voxel_m: float | None  #: the fusion's voxel size; None before the fuse stage
     map_run: int | None  #: the fuse run that made the map
 
@@ -130,7 +131,8 @@ def load_map_view(workspace: Workspace, site: str, version: str) -> MapView:
     for m in ("gap", "dispersion"):
         b = obstacles.get(m)
         if b:
-            boundaries[m] = {**b, "threshold": -b["bias"] / b["weight"]}
+            line = LinearBoundary(b["weight"], b["bias"])
+            boundaries[m] = {**b, "threshold": line.threshold, "rule": line.rule}
     return MapView(site, version, infos, mesh, ptr, seen,
                    np.c_[sparse["x"], sparse["y"], sparse["z"]].astype(np.float32),
                    np.c_[sparse["r"], sparse["g"], sparse["b"]].astype(np.uint8),

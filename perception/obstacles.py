@@ -44,6 +44,12 @@ class LinearBoundary:
         """The feature value on the boundary."""
         return -self.bias / self.weight
 
+    @property
+    def rule(self) -> str:
+        """The side of the boundary that says "obstacle", e.g. ``x > 0.188`` (a fitted boundary
+        may have the paper's opposite sign: ``x < 0.348``)."""
+        return f"x {'>' if self.weight > 0 else '<'} {self.threshold:.3f}"
+
 
 @dataclass(frozen=True)
 class ObstacleConfig:

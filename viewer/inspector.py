@@ -15,6 +15,7 @@ import viser
 from backend.errors import MapreviewError
 from backend.mapview import MODULES, FrameInfo, frame_modules
 from backend.review import VERDICTS, add_review
+from perception.obstacles import LinearBoundary
 from viewer.picking import project
 
 if TYPE_CHECKING:
@@ -158,8 +159,8 @@ class Inspector:
             else:
                 feature = f"{r['feature']:.3f}" if r.get("feature") is not None else "–"
                 # Inside a drive the gap's boundary is the lookahead's floor row, stored per frame.
-                threshold = v.get("threshold", b[m]["threshold"] if m in b else None)
-                bound = f"{threshold:.3f}" if threshold is not None else "–"
+                bound = LinearBoundary(1.0, -v["threshold"]).rule if "threshold" in v else \
+                    b[m]["rule"] if m in b else "–"
             lines.append(f"| {m} | {feature} | {bound} | {_verdict(r.get('verdict'))} |")
         lines.append(f"| **fused** | | | {_verdict(modules.get('fused', {}).get('verdict'))} |")
         vp = modules.get("vp", {}).get("values", {})

@@ -101,7 +101,7 @@ def test_eval_obstacles_and_train_obstacles(small_drive, tmp_path, capsys):
     printed = capsys.readouterr().out
     for name in ("gap", "dispersion"):  # the printed rule names the side of the boundary that says "obstacle"
         side = ">" if doc[name]["weight"] > 0 else "<"
-        assert f"obstacle when x {side} {-doc[name]['bias'] / doc[name]['weight']:.4f}" in printed
+        assert f"obstacle when x {side} {-doc[name]['bias'] / doc[name]['weight']:.3f}" in printed
     assert main(["train-obstacles", str(small_drive / "v1"), "--out", str(b)]) == 2  # exists, not replaced
     assert "pass --force" in capsys.readouterr().err
     assert main(["eval", "obstacles", str(small_drive / "v1"), "--limit", "4", "--boundaries", str(b)]) == 0

@@ -34,6 +34,10 @@ def test_paper_boundaries():
     assert cfg.dispersion.threshold == pytest.approx(1 / 0.6624)  # log10 Var(d) > 1.51
     assert cfg.dispersion.decide(1.52) and not cfg.dispersion.decide(1.50)
     assert LinearBoundary(-2.0, 1.0).decide(0.0)  # the sign of the weight is honoured
+    # The rule people read names the side that says "obstacle".
+    assert cfg.gap.rule == "x > 0.188" and cfg.dispersion.rule == "x > 1.510"
+    fitted = LinearBoundary(-3.773, 1.312)  # the demo-fitted gap boundary: the paper's opposite sign
+    assert fitted.rule == "x < 0.348" and fitted.decide(0.3) and not fitted.decide(0.4)
 
 
 def test_gap_is_the_free_run_of_the_floor_in_the_path():

@@ -70,6 +70,8 @@ def test_a_frustum_click_opens_the_frame_in_the_inspector(ui):
     ui.page.screenshot(path=str(ui.shots / "05-frame-20-inspector.png"))
     assert ui.page.get_by_text("Frame 20 ·").is_visible()
     assert ui.page.get_by_role("cell", name="gap", exact=True).is_visible()
+    # Each boundary says which side of it is "obstacle" (the paper's dispersion boundary here).
+    assert ui.page.get_by_role("cell", name="x > 1.510", exact=True).is_visible()
     # Inside the drive the depth module counted the drive's 3D points, and says so.
     rule = "px standing in the path; walls, their foot and specks excepted"
     assert ui.page.get_by_role("cell", name=rule).first.is_visible()
