@@ -49,7 +49,7 @@ def pose_drive(image_dir: Path, names: list[str], work_dir: Path, sfm: SfmConfig
         reconstruction.sfm.SfmError: when almost nothing registers.
     """
     model = run_sfm(image_dir, names, work_dir, sfm, progress)
-    wrong = _wrong_registrations(model, timestamps, alignment)
+    wrong, aligned = _wrong_registrations(model, timestamps, alignment)
     flagged = set(wrong)  # every frame found off the path in a model kept
     for _ in range(REREGISTER_ROUNDS):
         if not wrong:
@@ -61,19 +61,21 @@ def pose_drive(image_dir: Path, names: list[str], work_dir: Path, sfm: SfmConfig
             again = reregister(image_dir, work_dir, sfm, model, sorted(wrong))
         except SfmError:  # the rest of the drive alone poses too little: keep the model
             break
-        still = _wrong_registrations(again, timestamps, alignment)
+        still, again_aligned = _wrong_registrations(again, timestamps, alignment)
         if len(again.cam_from_world) - len(still) > len(model.cam_from_world) - len(wrong):
             for i, why in wrong.items():
                 if i not in again.cam_from_world:
                     again.unregistered[i] = f"its pose was off the drive's path ({why}); it did not register again"
-            model, wrong = again, still
+            model, wrong, aligned = again, still, again_aligned
             flagged |= set(still)
         # else: registration at a turn is a matter of RANSAC's luck: another round may succeed
     for i, why in wrong.items():  # a wrong registration is worse than none: its depth would land elsewhere
         del model.cam_from_world[i]
         model.unregistered[i] = f"its pose is off the drive's path ({why})"
     order = sorted(model.cam_from_world)
-    a, cams = _aligned(model, order, timestamps, alignment)
+    tested, a, cams = aligned
+    if order != tested:  # frames the test aligned with were then found off the path
+        a, cams = _aligned(model, order, timestamps, alignment)
     return PosedDrive(model, a, order, cams, transform_points(model.points, a.world_from_sfm),
                       sorted(flagged & set(order)))
 
@@ -91,10 +93,12 @@ def _aligned(model: SparseModel, order: list[int], timestamps: list[float | None
 
 
 def _wrong_registrations(model: SparseModel, timestamps: list[float | None] | None, alignment: AlignConfig
-                         ) -> dict[int, str]:
+                         ) -> tuple[dict[int, str], tuple[list[int], Alignment, np.ndarray]]:
     """Frames of ``model`` whose pose is off the drive's path, with why: a jump off the path
     (:func:`off_path`), and on a robot drive (scale from the camera height) a climb or drop no
-    robot makes (:func:`steep_segments`, on the cameras left by the first test)."""
+    robot makes (:func:`steep_segments`, on the cameras left by the first test). Also the
+    frames left by the first test with their alignment (:func:`_aligned`): the drive's, when
+    the second finds none."""
     order = sorted(model.cam_from_world)
     jumps = off_path(camera_centers(np.stack([model.cam_from_world[i] for i in order])), np.array(order))
     wrong = {i: f"{jump:.0f} steps from its neighbours" for i, jump in zip(order, jumps) if jump is not None}
@@ -104,7 +108,7 @@ def _wrong_registrations(model: SparseModel, timestamps: list[float | None] | No
         for i, why in zip(order, steep_segments(camera_centers(cams), alignment.camera_height_m)):
             if why is not None:
                 wrong[i] = why
-    return wrong
+    return wrong, (order, a, cams)
 
 
 def off_path(centres: np.ndarray, idx: np.ndarray, max_steps: float = 3.0) -> list[float | None]:
