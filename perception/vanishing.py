@@ -177,10 +177,15 @@ class PyramidConfig:
     Four nested rectangles centred on the depth VP; region i spans ``half_sizes[i]`` of the
     image width (and the same share of the height) on each side. An edge VP in region 0..3 is
     averaged with the depth VP with edge:depth weights 5:5, 4:6, 3:7, 2:8; outside all four the
-    depth VP is kept. The paper gives no sizes; these were chosen on York Urban and the demo.
+    depth VP is kept. The paper gives no sizes; these were chosen on York Urban and the demo's
+    single frames, where the geometric depth VP (the floor's farthest reach) is a weak cue that
+    should pull only an edge VP already near it: half of the sizes first chosen (5 / 10 / 15 /
+    20 %) take York's fused VP from 0.87° to 0.60° median (86 → 94 % under 5°) and leave the
+    floor and the obstacle verdicts as they were (docs/RESULTS.md). A model depth backend's VP
+    may deserve larger regions; that is not measured (no weights here).
     """
 
-    half_sizes: tuple[float, float, float, float] = (0.05, 0.10, 0.15, 0.20)
+    half_sizes: tuple[float, float, float, float] = (0.025, 0.05, 0.075, 0.10)
     edge_weights: tuple[float, float, float, float] = (0.5, 0.4, 0.3, 0.2)
 
 

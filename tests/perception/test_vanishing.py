@@ -43,11 +43,13 @@ def test_pyramid_regions_and_their_boundaries():
 def test_fusion_weights_follow_algorithm_1():
     shape = (200, 400)
     depth = np.array([200.0, 100.0])
-    for offset, edge_weight in ((10.0, 0.5), (30.0, 0.4), (50.0, 0.3), (70.0, 0.2)):
+    halves = PyramidConfig().half_sizes  # the default regions: an offset inside each
+    offsets = [400 * (inner + outer) / 2 for inner, outer in zip((0.0, *halves[:-1]), halves)]
+    for region_expected, (offset, edge_weight) in enumerate(zip(offsets, (0.5, 0.4, 0.3, 0.2))):
         edge = depth + [offset, 0.0]
         fused, region = fuse_vps(edge, depth, shape)
         assert fused == pytest.approx(depth + [edge_weight * offset, 0.0])
-        assert region == [10.0, 30.0, 50.0, 70.0].index(offset)
+        assert region == region_expected
     far = depth + [150.0, 0.0]
     assert fuse_vps(far, depth, shape)[0] == pytest.approx(depth)  # outside: the depth VP (paper)
     assert fuse_vps(far, depth, shape, outside="edge")[0] == pytest.approx(far)
