@@ -3,6 +3,10 @@
 Workers are spawned, not forked: a fork of a process that runs pycolmap or onnxruntime threads
 can deadlock (it did, in the test suite). Job functions must be module-level (picklable).
 
+Each worker runs one thread of OpenCV and of the BLAS / OpenMP pools (threadpoolctl): two
+processes on two cores, each with two BLAS threads spinning for work, made the perceive stage
+20 % slower.
+
 A worker's initializer that raises (a model file missing or unreadable) would break the pool
 with no message but a worker's traceback; its exception is kept instead and raised by every
 job, so the caller gets the error itself, as it would from one process.
@@ -18,6 +22,7 @@ from functools import partial
 from typing import Any
 
 import cv2
+from threadpoolctl import threadpool_limits
 
 _SPAWN = multiprocessing.get_context("spawn")
 _init_error: Exception | None = None  #: what this worker's initializer raised
@@ -26,11 +31,13 @@ _init_error: Exception | None = None  #: what this worker's initializer raised
 def _single_threaded(init: Callable[..., None] | None, args: tuple) -> None:
     global _init_error
     cv2.setNumThreads(1)  # one process per core already
+    threadpool_limits(1)
     if init is not None:
         try:
             init(*args)
         except Exception as exc:  # noqa: BLE001 -- raised by each job instead (module doc)
             _init_error = exc
+        threadpool_limits(1)  # and the pools of what it loaded (scikit-learn's OpenMP, SciPy's BLAS)
 
 
 def _job(fn: Callable[[Any], Any], job: Any) -> Any:
