@@ -41,6 +41,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from data.render import SiteRenderer
 from data.scene import VERSIONS, SceneObject, build_site, site_changes
@@ -182,6 +183,7 @@ def _label_image(object_id: np.ndarray, objects: list[SceneObject]) -> np.ndarra
 def _render_frames(args: tuple[DriveConfig, str, list[int], str]) -> list[dict]:
     """Worker: render and write the given frames of one version (returns their records)."""
     cfg, version, indices, out_dir = args
+    threadpool_limits(1)  # one worker per core: BLAS threads of its own would only compete
     out = Path(out_dir)
     objects = build_site(version)
     renderer = SiteRenderer(objects, cfg.seed)
