@@ -183,8 +183,12 @@ def _label_image(object_id: np.ndarray, objects: list[SceneObject]) -> np.ndarra
 def _render_frames(args: tuple[DriveConfig, str, list[int], str]) -> list[dict]:
     """Worker: render and write the given frames of one version (returns their records)."""
     cfg, version, indices, out_dir = args
-    threadpool_limits(1)  # one worker per core: BLAS threads of its own would only compete
-    out = Path(out_dir)
+    with threadpool_limits(1):  # one worker per core: BLAS threads of its own would only compete
+        return _render(cfg, version, indices, Path(out_dir))
+
+
+def _render(cfg: DriveConfig, version: str, indices: list[int], out: Path) -> list[dict]:
+    """Render and write the frames ``indices`` of one version into ``out``; their records."""
     objects = build_site(version)
     renderer = SiteRenderer(objects, cfg.seed)
     K = intrinsics(cfg)
