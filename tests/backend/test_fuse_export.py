@@ -155,7 +155,9 @@ def test_export_simplified_to_a_face_budget(fused_ws, tmp_path):
     gap, _ = cKDTree(vertices(full)).query(vertices(small))
     assert gap.max() < 1e-5  # each kept vertex is one of the map's own (its label and colour with it)
     area = sum(g.area for g in small.geometry.values()) / sum(g.area for g in full.geometry.values())
-    assert 0.6 < area < 1.3  # the surface stays (coarser)
+    # The surface stays (coarser). The 14-frame map differs with each SfM run, and so does what
+    # the decimation bridges: 0.83, 0.88, 1.05 and 1.38 in four runs (1.38 failed the old 1.3).
+    assert 0.6 < area < 1.6
     sidecar = json.loads(out[-1].read_text())
     assert sidecar["faces"] == faces and sidecar["faces_fused"] > 2000
     with pytest.raises(MapreviewError, match="at least 100 faces"):
