@@ -61,7 +61,7 @@ class MapView:
     seen_frames: np.ndarray  #: frame indices
     sparse_xyz: np.ndarray  #: (P, 3) float32, metres
     sparse_rgb: np.ndarray  #: (P, 3) uint8
-    boundaries: dict[str, dict]  #: module -> {"weight", "bias", "threshold", "rule", "source"}
+    boundaries: dict[str, dict]  #: module -> {"weight", "bias", "rule", "source"}
     voxel_m: float | None  #: the fusion's voxel size; None before the fuse stage
     map_run: int | None  #: the fuse run that made the map
 
@@ -131,8 +131,7 @@ def load_map_view(workspace: Workspace, site: str, version: str) -> MapView:
     for m in ("gap", "dispersion"):
         b = obstacles.get(m)
         if b:
-            line = LinearBoundary(b["weight"], b["bias"])
-            boundaries[m] = {**b, "threshold": line.threshold, "rule": line.rule}
+            boundaries[m] = {**b, "rule": LinearBoundary(b["weight"], b["bias"]).rule}
     return MapView(site, version, infos, mesh, ptr, seen,
                    np.c_[sparse["x"], sparse["y"], sparse["z"]].astype(np.float32),
                    np.c_[sparse["r"], sparse["g"], sparse["b"]].astype(np.uint8),
