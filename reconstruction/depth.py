@@ -369,7 +369,7 @@ def fit_to_points(prediction: np.ndarray, uv: np.ndarray, z: np.ndarray, inverse
         (H, W) float32 metres, NaN where the fit gives no positive depth; None when too few
         points fall inside the image or the robust fit fails.
     """
-    from sklearn.linear_model import HuberRegressor, RANSACRegressor
+    from sklearn.linear_model import HuberRegressor, LinearRegression, RANSACRegressor
 
     h, w = prediction.shape
     iu, iv = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
@@ -378,14 +378,17 @@ def fit_to_points(prediction: np.ndarray, uv: np.ndarray, z: np.ndarray, inverse
         return None
     x = prediction[iv[inside], iu[inside]].astype(np.float64)
     y = 1.0 / z[inside] if inverse else z[inside]
-    ransac = RANSACRegressor(HuberRegressor(fit_intercept=inverse), min_samples=max(5, min_points // 4),
+    # RANSAC's trials by least squares, then one Huber fit on its inliers (outliers that fall
+    # inside the residual band still pull a least-squares line). A Huber fit in every trial took
+    # 0.4-9 s per frame where the model's output fits the points badly and all 100 trials run.
+    ransac = RANSACRegressor(LinearRegression(fit_intercept=inverse), min_samples=max(5, min_points // 4),
                              residual_threshold=float(np.median(np.abs(y - np.median(y)))) * 0.5 + 1e-9,
                              random_state=0)
     try:
         ransac.fit(x[:, None], y)
+        est = HuberRegressor(fit_intercept=inverse).fit(x[ransac.inlier_mask_, None], y[ransac.inlier_mask_])
     except ValueError:
         return None
-    est = ransac.estimator_
     a, b = float(est.coef_[0]), float(est.intercept_) if inverse else 0.0
     out = a * prediction.astype(np.float64) + b
     with np.errstate(divide="ignore"):
