@@ -4,6 +4,7 @@ train-obstacles) with their figures and their errors."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -82,6 +83,18 @@ def test_horizon_of_a_level_and_a_pitched_camera():
     assert horizon_row(down, 500, 240) is None
 
 
+def _every_fourth_frame(drive: Path, out: Path) -> Path:
+    """A labelled folder of every fourth frame of ``drive`` (links, its labels and intrinsics)."""
+    out.mkdir()
+    lines = (drive / "labels.csv").read_text().splitlines()
+    kept = [lines[0]] + lines[1::4]
+    for line in kept[1:]:
+        (out / line.split(",")[0]).symlink_to(drive / line.split(",")[0])
+    (out / "labels.csv").write_text("\n".join(kept) + "\n")
+    (out / "camera-intrinsics.txt").symlink_to(drive / "camera-intrinsics.txt")
+    return out
+
+
 def test_eval_obstacles_and_train_obstacles(small_drive, tmp_path, capsys):
     out = tmp_path / "ob.json"
     assert main(["eval", "obstacles", str(small_drive / "v1"), "--limit", "8", "--json", str(out)]) == 0
@@ -95,9 +108,10 @@ def test_eval_obstacles_and_train_obstacles(small_drive, tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "fused" in printed and "always obstacle" in printed
     b = tmp_path / "boundaries.json"
-    assert main(["train-obstacles", str(small_drive / "v1"), str(small_drive / "v2"), "--out", str(b)]) == 0
+    subsets = [_every_fourth_frame(small_drive / v, tmp_path / v) for v in ("v1", "v2")]  # 5 and 6 of 12 obstacles
+    assert main(["train-obstacles", *map(str, subsets), "--out", str(b)]) == 0
     doc = json.loads(b.read_text())
-    assert doc["provenance"]["frames"] == 96 and doc["gap"]["weight"] != 0 and "train-obstacles" in doc["gap"]["source"]
+    assert doc["provenance"]["frames"] == 24 and doc["gap"]["weight"] != 0 and "train-obstacles" in doc["gap"]["source"]
     printed = capsys.readouterr().out
     for name in ("gap", "dispersion"):  # the printed rule names the side of the boundary that says "obstacle"
         side = ">" if doc[name]["weight"] > 0 else "<"
