@@ -80,10 +80,22 @@ class StereoConfig:
 
 
 def scale_intrinsics(K: np.ndarray, sx: float, sy: float | None = None) -> np.ndarray:
-    """K for an image resized by ``sx`` (and ``sy``) with pixel centres kept at +0.5."""
+    """K for an image resized by ``sx`` (and ``sy``). Pixel coordinates here are COLMAP's (and the
+    demo renderer's): pixel (i, j) covers [i, i + 1) x [j, j + 1), its centre at +0.5, so a resize
+    scales them exactly. (The formula for centres at integers shifted the principal point by a
+    quarter pixel at half size, and the plane sweep's far floor came out 1-2 % short.)"""
     sy = sx if sy is None else sy
-    S = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1.0]])
-    return S @ K
+    return np.diag([sx, sy, 1.0]) @ K
+
+
+#: Pixel indices (what OpenCV's warps address, centres at integers) to pixel coordinates.
+_INDEX_TO_PIXEL = np.array([[1.0, 0.0, 0.5], [0.0, 1.0, 0.5], [0.0, 0.0, 1.0]])
+
+
+def index_homography(H: np.ndarray) -> np.ndarray:
+    """(3, 3) homography ``H`` between pixel coordinates (centres at +0.5) as the map between
+    pixel indices that ``cv2.warpPerspective`` applies."""
+    return np.linalg.inv(_INDEX_TO_PIXEL) @ H @ _INDEX_TO_PIXEL
 
 
 def camera_center(cam_from_world: np.ndarray) -> np.ndarray:
@@ -151,7 +163,7 @@ def _sweep(ref: np.ndarray, mu_r: np.ndarray, var_r: np.ndarray, K: np.ndarray, 
         scores = np.empty((len(others), h, w), np.float32)
         for o, (img, (R, t)) in enumerate(zip(others, rel)):
             # A point X on the plane n.X = d maps to R X + t = (R + t n^T / d) X in the other camera.
-            H = K @ (R + np.outer(t, normal) / d) @ K_inv
+            H = index_homography(K @ (R + np.outer(t, normal) / d) @ K_inv)
             warped = cv2.warpPerspective(img, H, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                          borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
             scores[o] = _zncc(ref, mu_r, var_r, warped, k)

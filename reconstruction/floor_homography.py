@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 
 from reconstruction.align import camera_centers
-from reconstruction.depth import pixel_rays
+from reconstruction.depth import index_homography, pixel_rays
 
 
 def floor_homography(K_a: np.ndarray, cam_a_from_world: np.ndarray, K_b: np.ndarray,
@@ -54,6 +54,7 @@ def floor_evidence(grey_a: np.ndarray, grey_b: np.ndarray, H_ab: np.ndarray, hor
     """
     h, w = grey_a.shape
     a = cv2.GaussianBlur(grey_a.astype(np.float32), (0, 0), 1.5)
+    H_ab = index_homography(H_ab)
     warped = cv2.warpPerspective(grey_b.astype(np.float32), H_ab, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                  borderMode=cv2.BORDER_CONSTANT, borderValue=-1)
     inside = cv2.warpPerspective(np.ones_like(grey_b, np.float32), H_ab, (w, h),

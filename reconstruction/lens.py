@@ -7,9 +7,9 @@ stage's default for a video without known intrinsics; RADIAL; OPENCV; ...) is re
 without the lens's distortion. Depth maps are stored in that pinhole image; images and labels
 are resampled to it where they meet depth.
 
-Pixel coordinates are those of :func:`reconstruction.depth.scale_intrinsics` and ``cv2.remap``
-(pixel centres at integers) at any image size of the calibrated aspect; a model without
-distortion gives the identity (no resampling at all).
+Pixel coordinates are COLMAP's (pixel centres at +0.5; :func:`reconstruction.depth.scale_intrinsics`),
+at any image size of the calibrated aspect; ``cv2.remap`` addresses pixel indices, half a pixel
+less. A model without distortion gives the identity (no resampling at all).
 """
 
 from __future__ import annotations
@@ -55,14 +55,14 @@ def _map(lens: Lens, size: tuple[int, int], to_pinhole: bool) -> np.ndarray:
     K = camera_matrix(lens.model, list(lens.params))
     f, c = np.array([K[0, 0], K[1, 1]]), K[:2, 2]
     u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-    full = (np.c_[u.ravel(), v.ravel()] + 0.5) / s - 0.5  # the target pixels at the calibrated size
+    full = (np.c_[u.ravel(), v.ravel()] + 0.5) / s  # the target pixels' centres at the calibrated size
     cam = _camera(lens)
     if to_pinhole:
         x = (full - c) / f
         src = cam.img_from_cam(np.c_[x, np.ones(len(x))], check_cheirality=False)
     else:
         src = cam.cam_from_img(full) * f + c
-    return ((src + 0.5) * s - 0.5).reshape(h, w, 2).astype(np.float32)
+    return (src * s - 0.5).reshape(h, w, 2).astype(np.float32)  # pixel indices at ``size``
 
 
 def _remap(image: np.ndarray, lens: Lens, to_pinhole: bool, interpolation: int) -> np.ndarray:

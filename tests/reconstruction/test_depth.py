@@ -14,6 +14,7 @@ from reconstruction.depth import (
     fit_to_points,
     plane_sweep,
     refine_depth,
+    index_homography,
     scale_intrinsics,
     select_neighbours,
 )
@@ -86,9 +87,22 @@ def test_refinement_at_the_images_resolution_sharpens_far_depth(small_drive):
 
 
 def test_scale_intrinsics_keeps_pixel_centres():
-    K = np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]])
+    K = np.array([[500.0, 0, 320.0], [0, 500.0, 240.0], [0, 0, 1]])  # the optical axis through a 640x480 image's centre
     half = scale_intrinsics(K, 0.5)
-    assert half[0, 0] == 250 and half[0, 2] == pytest.approx(159.5) and half[1, 2] == pytest.approx(119.5)
+    assert half[0, 0] == 250 and half[0, 2] == pytest.approx(160.0) and half[1, 2] == pytest.approx(120.0)
+    # A warp by index_homography moves what lies at pixel coordinates (u, v) to H (u, v): the
+    # pixel whose centre is at (10.5, 20.5) under a shift by (2, 3) lands at index (12, 23).
+    img = np.zeros((40, 40), np.float32)
+    img[20, 10] = 1.0
+    H = np.array([[1.0, 0, 2.0], [0, 1.0, 3.0], [0, 0, 1]])
+    moved = cv2.warpPerspective(img, np.linalg.inv(index_homography(H)), (40, 40), flags=cv2.WARP_INVERSE_MAP)
+    assert moved[23, 12] == 1.0
+    # A zoom about the image centre (pixel coordinates 20, 20) keeps the centre where it is.
+    Z = np.array([[2.0, 0, -20.0], [0, 2.0, -20.0], [0, 0, 1]])
+    img[:] = 0
+    img[19:21, 19:21] = 1.0  # the four pixels around the centre
+    zoomed = cv2.warpPerspective(img, np.linalg.inv(index_homography(Z)), (40, 40), flags=cv2.WARP_INVERSE_MAP)
+    assert zoomed[18:22, 18:22].sum() == pytest.approx(16.0) and zoomed.sum() == pytest.approx(16.0)
 
 
 def test_fit_to_points_recovers_scale_and_shift_despite_outliers():

@@ -43,9 +43,9 @@ def test_points_land_where_the_pinhole_camera_sees_them(width):
     rays = np.array([[x, y] for x in (-0.55, -0.3, 0.0, 0.3, 0.55) for y in (-0.42, 0.0, 0.42)])
     camera = pycolmap.Camera(model=LENS.model, width=640, height=480, params=list(LENS.params))
     seen = camera.img_from_cam(np.c_[rays, np.ones(len(rays))])  # pixels at 640 px
-    seen = (seen + 0.5) * s - 0.5  # at this size (scale_intrinsics' convention)
+    seen = seen * s - 0.5  # pixel indices at this size (COLMAP's coordinates put pixel centres at +0.5)
     K = scale_intrinsics(camera_matrix(LENS.model, list(LENS.params)), s)
-    pinhole = rays @ K[:2, :2].T + K[:2, 2]
+    pinhole = rays @ K[:2, :2].T + K[:2, 2] - 0.5
     assert np.abs(seen - pinhole).max() > 4.5 * s  # the lens moves them: the test would see a no-op
     found = _centroids(to_pinhole(_dots(seen, size), LENS), pinhole)
     assert np.abs(found - pinhole).max() < 0.1
