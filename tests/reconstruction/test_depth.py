@@ -12,9 +12,9 @@ from reconstruction.depth import (
     consistency,
     fill_planar,
     fit_to_points,
+    index_homography,
     plane_sweep,
     refine_depth,
-    index_homography,
     scale_intrinsics,
     select_neighbours,
 )
