@@ -83,7 +83,8 @@ def scale_intrinsics(K: np.ndarray, sx: float, sy: float | None = None) -> np.nd
     """K for an image resized by ``sx`` (and ``sy``). Pixel coordinates here are COLMAP's (and the
     demo renderer's): pixel (i, j) covers [i, i + 1) x [j, j + 1), its centre at +0.5, so a resize
     scales them exactly. (The formula for centres at integers shifted the principal point by a
-    quarter pixel at half size, and the plane sweep's far floor came out 1-2 % short.)"""
+    quarter pixel at half size; with the sweep's warps also off, its floor at 2-5 m came out
+    2-3.5 % short on the demo's true poses.)"""
     sy = sx if sy is None else sy
     return np.diag([sx, sy, 1.0]) @ K
 
