@@ -40,7 +40,7 @@ from backend.plyio import read_ply
 from backend.pose import PoseConfig
 from backend.workspace import Workspace
 from perception.labels import Label
-from reconstruction.depth import scale_intrinsics
+from reconstruction.depth import pixel_rays, scale_intrinsics
 from reconstruction.fusion import (
     _TO_MAP,
     MAP_LABELS,
@@ -83,7 +83,7 @@ def _backproject(frames: list[FusionFrame], depth_max: float) -> tuple[np.ndarra
     for f in frames:
         v, u = np.nonzero(np.isfinite(f.depth) & (f.depth <= depth_max))
         z = f.depth[v, u].astype(np.float64)
-        cam = np.linalg.inv(f.K) @ np.stack([u + 0.5, v + 0.5, np.ones_like(z)]) * z
+        cam = pixel_rays(f.K, *f.depth.shape)[:, v, u] * z
         pts.append((f.cam_from_world[:, :3].T @ (cam - f.cam_from_world[:, 3:4])).T)
         if f.labels is not None:
             labs.append(f.labels[v, u])

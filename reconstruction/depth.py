@@ -346,10 +346,8 @@ def consistency(depth: np.ndarray, K: np.ndarray, pose: np.ndarray, other_depths
     """(H, W) int: how many neighbours' depth maps agree with ``depth`` at each pixel: the pixel's
     3D point, projected into the neighbour, lands on a depth within ``rel_tol`` of its own."""
     h, w = depth.shape
-    v, u = np.indices((h, w), dtype=np.float32)
     ok = np.isfinite(depth)
-    rays = np.linalg.inv(K) @ np.stack([u[ok] + 0.5, v[ok] + 0.5, np.ones(ok.sum(), np.float32)])
-    cam = rays * depth[ok]
+    cam = pixel_rays(K, h, w)[:, ok] * depth[ok]
     world = pose[:, :3].T @ (cam - pose[:, 3:4])
     agree = np.zeros(ok.sum(), np.int32)
     for D, P in zip(other_depths, other_poses):
@@ -435,8 +433,7 @@ def fill_planar(depth: np.ndarray, confidence: np.ndarray, rgb: np.ndarray, K: n
 
     h, w = depth.shape
     seg = felzenszwalb(rgb, scale=cfg.segment_scale, sigma=0.8, min_size=cfg.segment_min_size)
-    v, u = np.indices((h, w), dtype=np.float64)
-    rays = np.stack([(u + 0.5 - K[0, 2]) / K[0, 0], (v + 0.5 - K[1, 2]) / K[1, 1], np.ones((h, w))], axis=-1)
+    rays = np.ascontiguousarray(np.moveaxis(pixel_rays(K, h, w), 0, -1))  # (h, w, 3)
     out, conf = depth.copy(), confidence.copy()
     valid = np.isfinite(depth)
     order = np.argsort(seg.ravel(), kind="stable")
