@@ -89,14 +89,15 @@ def scale_intrinsics(K: np.ndarray, sx: float, sy: float | None = None) -> np.nd
     return np.diag([sx, sy, 1.0]) @ K
 
 
-#: Pixel indices (what OpenCV's warps address, centres at integers) to pixel coordinates.
+#: Pixel indices (what OpenCV's warps address, centres at integers) to pixel coordinates, and back.
 _INDEX_TO_PIXEL = np.array([[1.0, 0.0, 0.5], [0.0, 1.0, 0.5], [0.0, 0.0, 1.0]])
+_PIXEL_TO_INDEX = np.linalg.inv(_INDEX_TO_PIXEL)
 
 
 def index_homography(H: np.ndarray) -> np.ndarray:
     """(3, 3) homography ``H`` between pixel coordinates (centres at +0.5) as the map between
     pixel indices that ``cv2.warpPerspective`` applies."""
-    return np.linalg.inv(_INDEX_TO_PIXEL) @ H @ _INDEX_TO_PIXEL
+    return _PIXEL_TO_INDEX @ H @ _INDEX_TO_PIXEL
 
 
 def camera_center(cam_from_world: np.ndarray) -> np.ndarray:
