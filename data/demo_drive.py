@@ -44,7 +44,9 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from data.render import SiteRenderer
-from data.scene import VERSIONS, SceneObject, build_site, site_changes
+from data.layout import SyntheticSite, make_site, observe_changes, seen_grid
+from data.paths import RoundedPath
+from data.scene import DEMO_LAYOUT, VERSIONS, SceneObject, build_site, site_changes
 from perception.labels import Label
 
 SITE_NAME = "demo"
@@ -74,30 +76,20 @@ class DriveConfig:
     noise_sigma: float = 1.5
     #: Worker processes for rendering (0 = one per core).
     workers: int = 0
+    #: ``"demo"``: the fixed demo site; ``"random"``: a floor plan, obstacles and remodel drawn
+    #: from ``seed`` (:mod:`data.layout`), driven with the demo's frame spacing.
+    layout: str = "demo"
 
 
-# The path: (start, end) of straight parts and a left arc between them.
-_P0 = np.array([1.0, 0.0])
-_TURN_START = np.array([5.5, 0.0])
-_TURN_CENTER = np.array([5.5, 1.5])
-_TURN_RADIUS = 1.5
-_P_END = np.array([7.0, 8.5])
-_L1 = float(_TURN_START[0] - _P0[0])
-_L2 = _TURN_RADIUS * math.pi / 2
-_L3 = float(_P_END[1] - (_TURN_CENTER[1]))
-PATH_LENGTH_M = _L1 + _L2 + _L3
+#: The demo's path: down the corridor, a left turn at the T-junction, along the junction into the hall.
+DEMO_PATH = RoundedPath(((1.0, 0.0), (7.0, 0.0), (7.0, 8.5)), radius=1.5)
+PATH_LENGTH_M = DEMO_PATH.length
 
 
 def path_pose(s: float) -> tuple[np.ndarray, float]:
-    """Robot position (x, y) in metres and heading (rad, from +x) at arc length ``s`` (m)."""
-    s = float(np.clip(s, 0.0, PATH_LENGTH_M))
-    if s <= _L1:
-        return _P0 + np.array([s, 0.0]), 0.0
-    if s <= _L1 + _L2:
-        a = (s - _L1) / _TURN_RADIUS  # swept angle
-        pos = _TURN_CENTER + _TURN_RADIUS * np.array([math.sin(a), -math.cos(a)])
-        return pos, a
-    return np.array([_P_END[0], _TURN_CENTER[1] + (s - _L1 - _L2)]), math.pi / 2
+    """Robot position (x, y) in metres and heading (rad, from +x) at arc length ``s`` (m) of the
+    demo's path."""
+    return DEMO_PATH.pose(s)
 
 
 def camera_pose(position_xy: np.ndarray, heading: float, height: float, pitch_deg: float,
@@ -122,14 +114,16 @@ def intrinsics(cfg: DriveConfig) -> np.ndarray:
     return np.array([[f, 0, cfg.width / 2], [0, f, cfg.height / 2], [0, 0, 1]])
 
 
-def frame_poses(cfg: DriveConfig) -> list[dict]:
-    """Per frame: ``timestamp`` (s), ``cam_from_world`` (4x4), ``heading`` (rad), ``position``."""
+def frame_poses(cfg: DriveConfig, path: RoundedPath = DEMO_PATH, frames: int | None = None) -> list[dict]:
+    """Per frame: ``timestamp`` (s), ``cam_from_world`` (4x4), ``heading`` (rad), ``position``;
+    ``frames`` (default ``cfg.frames``) spread evenly along the driven part of ``path``."""
     rng = np.random.default_rng(cfg.seed)
     phases = rng.uniform(0, 2 * math.pi, 4)
     out = []
-    for i in range(cfg.frames):
-        s = cfg.path_fraction * PATH_LENGTH_M * i / max(1, cfg.frames - 1)
-        pos, heading = path_pose(s)
+    frames = cfg.frames if frames is None else frames
+    for i in range(frames):
+        s = cfg.path_fraction * path.length * i / max(1, frames - 1)
+        pos, heading = path.pose(s)
         pitch = cfg.pitch_down_deg + cfg.wobble_deg * math.sin(1.3 * s + phases[0]) * math.cos(0.7 * s + phases[1])
         roll = cfg.wobble_deg * math.sin(1.1 * s + phases[2]) * math.cos(0.5 * s + phases[3])
         out.append({"timestamp": s / cfg.speed_m_s, "position": pos, "heading": heading,
@@ -187,12 +181,20 @@ def _render_frames(args: tuple[DriveConfig, str, list[int], str]) -> list[dict]:
         return _render(cfg, version, indices, Path(out_dir))
 
 
+def version_frames(cfg: DriveConfig, site: SyntheticSite, version: str) -> int:
+    """Frames of one version's drive: ``cfg.frames`` on the demo's path, the same spacing on others."""
+    if site.layout is DEMO_LAYOUT:
+        return cfg.frames
+    return max(2, round(cfg.frames * site.paths[version].length / PATH_LENGTH_M))
+
+
 def _render(cfg: DriveConfig, version: str, indices: list[int], out: Path) -> list[dict]:
     """Render and write the frames ``indices`` of one version into ``out``; their records."""
-    objects = build_site(version)
+    site = make_site(cfg)
+    objects = build_site(version, site.layout)
     renderer = SiteRenderer(objects, cfg.seed)
     K = intrinsics(cfg)
-    poses = frame_poses(cfg)
+    poses = frame_poses(cfg, site.paths[version], version_frames(cfg, site, version))
     records = []
     for i in indices:
         pose = poses[i]
@@ -219,10 +221,12 @@ def _render(cfg: DriveConfig, version: str, indices: list[int], out: Path) -> li
 def generate_version(cfg: DriveConfig, version: str, out_dir: Path) -> dict:
     """Render one version of the drive into ``out_dir`` (created); returns its drive.json dict."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    objects = build_site(version)
+    site = make_site(cfg)
+    objects = build_site(version, site.layout)
     K = intrinsics(cfg)
-    workers = cfg.workers or min(cfg.frames, max(1, len(os.sched_getaffinity(0))))
-    chunks = [list(range(k, cfg.frames, workers)) for k in range(workers)]
+    frames = version_frames(cfg, site, version)
+    workers = cfg.workers or min(frames, max(1, len(os.sched_getaffinity(0))))
+    chunks = [list(range(k, frames, workers)) for k in range(workers)]
     jobs = [(cfg, version, c, str(out_dir)) for c in chunks if c]
     if len(jobs) == 1:
         results = [_render_frames(jobs[0])]
@@ -240,8 +244,8 @@ def generate_version(cfg: DriveConfig, version: str, out_dir: Path) -> dict:
     for obj in objects:
         obj.mesh.export(meshes / f"{obj.name}.ply")
     drive = {
-        "site": SITE_NAME, "version": version, "config": asdict(cfg), "K": K.tolist(),
-        "path_length_m": PATH_LENGTH_M, "gravity_world": [0.0, 0.0, -1.0],
+        "site": site.name, "version": version, "config": asdict(cfg), "K": K.tolist(),
+        "path_length_m": cfg.path_fraction * site.paths[version].length, "gravity_world": [0.0, 0.0, -1.0],
         "objects": [{"name": o.name, "label": o.label.name.lower(), "kind": o.kind, "material": o.material,
                      "placement": asdict(o.placement) if o.placement else None, "params": o.params,
                      "mesh": f"meshes/{o.name}.ply"} for o in objects],
@@ -252,19 +256,28 @@ def generate_version(cfg: DriveConfig, version: str, out_dir: Path) -> dict:
 
 
 def generate_site(out_dir: Path, cfg: DriveConfig = DriveConfig(), versions: tuple[str, ...] = VERSIONS) -> dict:
-    """Render every version of the demo drive into ``out_dir``/VERSION and write site.json.
+    """Render every version of the drive's site into ``out_dir``/VERSION and write site.json:
+    the changes between the first and the last version, each with what the drives saw of it
+    (:func:`data.layout.observe_changes`), and per version ``seen-grid.npz``, the floor cells
+    its frames saw.
 
     Returns:
         The site.json dict, with ``render_seconds`` per version.
     """
     out_dir.mkdir(parents=True, exist_ok=True)
+    synthetic = make_site(cfg)
     seconds = {}
     for version in versions:
         t0 = time.perf_counter()
         generate_version(cfg, version, out_dir / version)
+        seen_grid(out_dir / version).save(out_dir / version / "seen-grid.npz")
         seconds[version] = time.perf_counter() - t0
-    site = {"site": SITE_NAME, "versions": list(versions), "config": asdict(cfg),
-            "changes": site_changes(versions[0], versions[-1]) if len(versions) > 1 else [],
-            "render_seconds": seconds}
+    changes = []
+    if len(versions) > 1:
+        changes = observe_changes(site_changes(versions[0], versions[-1], synthetic.layout), synthetic.layout,
+                                  out_dir / versions[0], out_dir / versions[-1])
+    site = {"site": synthetic.name, "layout": cfg.layout, "versions": list(versions), "config": asdict(cfg),
+            "changes": changes, "render_seconds": seconds,
+            "path_length_m": {v: cfg.path_fraction * synthetic.paths[v].length for v in versions}}
     (out_dir / "site.json").write_text(json.dumps(site, indent=1))
     return site

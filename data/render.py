@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 
-from data.scene import CEILING_Z, ROOMS, SceneObject
+from data.scene import CEILING_Z, SceneObject
 from data.textures import GLOSS, Noise, material_color
 
 
@@ -26,10 +26,11 @@ class Render:
     points_world: np.ndarray  #: float32 (H, W, 3) hit points in world coordinates (NaN where none)
 
 
-def ceiling_lights(spacing: float = 3.0) -> np.ndarray:
-    """(L, 3) positions of the ceiling lights: a grid in each room, 5 cm under the ceiling."""
+def ceiling_lights(rects: list[tuple[float, float, float, float]], spacing: float = 3.0) -> np.ndarray:
+    """(L, 3) positions of the ceiling lights: a grid over each floor rectangle (x0, y0, x1, y1),
+    5 cm under the ceiling."""
     lights = []
-    for (x0, y0, x1, y1), _ in ROOMS.values():
+    for x0, y0, x1, y1 in rects:
         nx, ny = max(1, round((x1 - x0) / spacing)), max(1, round((y1 - y0) / spacing))
         for i in range(nx):
             for j in range(ny):
@@ -43,7 +44,7 @@ class SiteRenderer:
     def __init__(self, objects: list[SceneObject], seed: int):
         self.objects = objects
         self.noise = Noise(seed)
-        self.lights = ceiling_lights()
+        self.lights = ceiling_lights([tuple(r) for o in objects for r in o.params.get("rects", ())])
         self.scene = o3d.t.geometry.RaycastingScene()
         self._object_of_geometry: dict[int, int] = {}
         for index, obj in enumerate(objects):

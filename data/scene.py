@@ -1,9 +1,10 @@
-"""The demo site: an L/T-shaped corridor opening into a hall, with obstacles, in two versions.
+"""Synthetic sites: a :class:`SiteLayout` (floors, walls, obstacles per version) and its meshes.
 
-World frame: Z up, metres, floor at z = 0. Every object is a triangle mesh in world
-coordinates with one :class:`~perception.labels.Label` and one material name (see
-:mod:`data.textures`). Version ``v2`` is a remodel of ``v1``: some obstacles moved, one removed,
-some added; :func:`site_changes` lists the differences.
+The fixed demo site (:data:`DEMO_LAYOUT`) is an L/T-shaped corridor opening into a hall;
+:mod:`data.layout` draws random ones. World frame: Z up, metres, floor at z = 0. Every object
+is a triangle mesh in world coordinates with one :class:`~perception.labels.Label` and one
+material name (see :mod:`data.textures`). Version ``v2`` is a remodel of ``v1``: some obstacles
+moved, some removed, some added; :func:`site_changes` lists the differences.
 """
 
 from __future__ import annotations
@@ -139,8 +140,13 @@ def open_shelf(width: float = 1.2, depth: float = 0.4, height: float = 1.6, leve
     return parts
 
 
+#: One obstacle: (kind, material, (builder name, *builder args), placement).
+ObstacleSpec = tuple[ObjectKind, str, tuple, Placement]
+Rect = tuple[float, float, float, float]
+Segment = tuple[tuple[float, float], tuple[float, float]]
+
 #: Obstacles of each version: name -> (kind, material, builder args, placement).
-_OBSTACLES: dict[str, dict[str, tuple]] = {
+_OBSTACLES: dict[str, dict[str, ObstacleSpec]] = {
     "v1": {
         "box_1": ("solid", "cardboard", ("box", (0.5, 0.5, 0.6)), Placement(2.8, 0.72, 0.1)),
         "bin_1": ("solid", "plastic", ("bin", 0.18, 0.55), Placement(1.8, -0.74)),
@@ -175,21 +181,48 @@ _PICTURES = {
 VERSIONS = ("v1", "v2")
 
 
-def _structure() -> list[SceneObject]:
+@dataclass(frozen=True)
+class SiteLayout:
+    """The plan of a synthetic site: what stands where in each version (metres, world frame)."""
+
+    name: str
+    #: Floor regions: name -> (the rectangles (x0, y0, x1, y1) it is made of, its material).
+    floors: dict[str, tuple[list[Rect], str]]
+    #: Wall segments ((x0, y0), (x1, y1)) on the boundary of the free space, which lies on the
+    #: left of each (counter-clockwise around the free space).
+    walls: list[Segment]
+    #: version -> obstacle name -> its spec.
+    obstacles: dict[str, dict[str, ObstacleSpec]]
+    #: Pictures on walls: name -> ((x0, y0, x1, y1) footprint, (z0, z1)).
+    pictures: dict[str, tuple[Rect, tuple[float, float]]] = field(default_factory=dict)
+
+    @property
+    def versions(self) -> tuple[str, ...]:
+        return tuple(self.obstacles)
+
+
+DEMO_LAYOUT = SiteLayout(
+    name="demo",
+    floors={room: ([rect], material) for room, (rect, material) in ROOMS.items()},
+    walls=[(WALL_OUTLINE[i], WALL_OUTLINE[(i + 1) % len(WALL_OUTLINE)]) for i in range(len(WALL_OUTLINE))],
+    obstacles=_OBSTACLES,
+    pictures=_PICTURES,
+)
+
+
+def _structure(layout: SiteLayout) -> list[SceneObject]:
     objects: list[SceneObject] = []
-    for room, ((x0, y0, x1, y1), material) in ROOMS.items():
-        floor = trimesh.Trimesh(
-            vertices=[(x0, y0, 0), (x1, y0, 0), (x1, y1, 0), (x0, y1, 0)], faces=[(0, 1, 2), (0, 2, 3)],
-            process=False)
-        objects.append(SceneObject(f"floor_{room}", Label.FLOOR, "structure", material, floor))
-    xs = [p[0] for p in WALL_OUTLINE]
-    ys = [p[1] for p in WALL_OUTLINE]
-    ceiling = _box((max(xs) - min(xs) + 1, max(ys) - min(ys) + 1, 0.05),
-                   ((max(xs) + min(xs)) / 2, (max(ys) + min(ys)) / 2, CEILING_Z + 0.025))
+    for region, (rects, material) in layout.floors.items():
+        quads = [trimesh.Trimesh(vertices=[(x0, y0, 0), (x1, y0, 0), (x1, y1, 0), (x0, y1, 0)],
+                                 faces=[(0, 1, 2), (0, 2, 3)], process=False) for x0, y0, x1, y1 in rects]
+        floor = quads[0] if len(quads) == 1 else trimesh.util.concatenate(quads)
+        objects.append(SceneObject(f"floor_{region}", Label.FLOOR, "structure", material, floor,
+                                   params={"rects": [list(r) for r in rects]}))
+    ends = np.array([p for seg in layout.walls for p in seg], float)
+    (x_lo, y_lo), (x_hi, y_hi) = ends.min(axis=0), ends.max(axis=0)
+    ceiling = _box((x_hi - x_lo + 1, y_hi - y_lo + 1, 0.05), ((x_hi + x_lo) / 2, (y_hi + y_lo) / 2, CEILING_Z + 0.025))
     objects.append(SceneObject("ceiling", Label.CEILING, "structure", "ceiling", ceiling))
-    n = len(WALL_OUTLINE)
-    for i in range(n):
-        (ax, ay), (bx, by) = WALL_OUTLINE[i], WALL_OUTLINE[(i + 1) % n]
+    for i, ((ax, ay), (bx, by)) in enumerate(layout.walls):
         d = np.array([bx - ax, by - ay], float)
         length = float(np.linalg.norm(d))
         d /= length
@@ -199,38 +232,38 @@ def _structure() -> list[SceneObject]:
         extents = (length + 2 * t, t, CEILING_Z) if abs(d[0]) > 0.5 else (t, length + 2 * t, CEILING_Z)
         wall = _box(extents, (center[0], center[1], CEILING_Z / 2))
         objects.append(SceneObject(f"wall_{i:02d}", Label.WALL, "structure", "plaster", wall))
-    for name, ((x0, y0, x1, y1), (z0, z1)) in _PICTURES.items():
+    for name, ((x0, y0, x1, y1), (z0, z1)) in layout.pictures.items():
         pic = _box((x1 - x0, y1 - y0, z1 - z0), ((x0 + x1) / 2, (y0 + y1) / 2, (z0 + z1) / 2))
         objects.append(SceneObject(name, Label.PICTURE, "picture", "painting", pic))
     return objects
 
 
-def build_site(version: str) -> list[SceneObject]:
-    """All objects of one version of the demo site (structure, pictures, obstacles).
+def build_site(version: str, layout: SiteLayout = DEMO_LAYOUT) -> list[SceneObject]:
+    """All objects of one version of a site (structure, pictures, obstacles).
 
     Args:
         version: ``"v1"`` or ``"v2"``.
     Returns:
         Objects in a fixed order; the list index is the object id used in renders.
     """
-    if version not in _OBSTACLES:
-        raise ValueError(f"unknown demo version {version!r}; expected one of {VERSIONS}")
-    objects = _structure()
-    for name, (kind, material, (builder, *args), placement) in _OBSTACLES[version].items():
+    if version not in layout.obstacles:
+        raise ValueError(f"unknown version {version!r} of site {layout.name}; expected one of {layout.versions}")
+    objects = _structure(layout)
+    for name, (kind, material, (builder, *args), placement) in layout.obstacles[version].items():
         mesh = _place(_BUILDERS[builder](*args), placement)
         objects.append(SceneObject(name, Label.OBSTACLE, kind, material, mesh, placement,
                                    {"type": builder, "args": [list(a) if isinstance(a, tuple) else a for a in args]}))
     return objects
 
 
-def site_changes(before: str = "v1", after: str = "v2") -> list[dict]:
+def site_changes(before: str = "v1", after: str = "v2", layout: SiteLayout = DEMO_LAYOUT) -> list[dict]:
     """Obstacle changes between two versions: ``added``, ``removed`` or ``moved`` (with poses).
 
     Returns:
         One dict per changed obstacle: ``object``, ``change``, ``from`` / ``to`` as
         ``[x, y, yaw]`` (m, m, rad) where they apply, and ``distance_m`` for moves.
     """
-    a, b = _OBSTACLES[before], _OBSTACLES[after]
+    a, b = layout.obstacles[before], layout.obstacles[after]
     changes = []
     for name in sorted(set(a) | set(b)):
         pa = a[name][3] if name in a else None
