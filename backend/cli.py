@@ -42,7 +42,7 @@ def _drive_config(args: argparse.Namespace):
     from data.demo_drive import DriveConfig
 
     w, h = args.size
-    return DriveConfig(seed=args.seed, frames=args.frames, width=w, height=h)
+    return DriveConfig(seed=args.seed, frames=args.frames, width=w, height=h, layout=args.layout)
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -81,7 +81,7 @@ def cmd_generate(args: argparse.Namespace) -> int:
     out = Path(args.out)
     site = generate_site(out, _drive_config(args))
     for v, s in site["render_seconds"].items():
-        print(f"{out / v}: {args.frames} frames rendered in {s:.1f} s")
+        print(f"{out / v}: rendered in {s:.1f} s")
     print(f"{out / 'site.json'}: {len(site['changes'])} changes between versions")
     return 0
 
@@ -296,6 +296,9 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--frames", type=int, default=48, help="frames per version (default 48)")
         p.add_argument("--seed", type=int, default=7, help="seed of textures and camera wobble (default 7)")
         p.add_argument("--size", type=_size, default=(640, 480), metavar="WxH", help="image size (default 640x480)")
+        p.add_argument("--layout", choices=("demo", "random"), default="demo",
+                       help="demo: the fixed demo site (default); random: a floor plan, obstacles and remodel drawn "
+                            "from --seed (site random-SEED; frames at the demo's spacing)")
 
     def view_options(p: argparse.ArgumentParser) -> None:
         p.add_argument("--host", default="127.0.0.1", help="address to serve on (0.0.0.0: every interface)")

@@ -459,7 +459,7 @@ class SeenGrid:
         return float(hits.mean())
 
 
-def seen_grid(folder: Path, stride: int = 4) -> SeenGrid:
+def seen_grid(folder: Path, stride: int = 2) -> SeenGrid:
     """The :class:`SeenGrid` of a rendered drive (every ``stride``-th pixel of its depth)."""
     drive = DriveDepth.read(folder)
     pts = []

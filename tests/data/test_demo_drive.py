@@ -151,7 +151,15 @@ def test_site_changes_between_versions(small_drive):
     changes = {c["object"]: c["change"] for c in site["changes"]}
     assert changes == {"box_1": "moved", "bin_1": "removed", "chair_1": "moved", "box_3": "added",
                        "chair_2": "added"}
-    assert site["changes"] == site_changes("v1", "v2")
+    truth = ("footprint_from", "footprint_to", "observed", "expected")
+    assert [{k: v for k, v in c.items() if k not in truth} for c in site["changes"]] == site_changes("v1", "v2")
+    # What a detector can see: bin_1 never comes into v1's view (it stands 43 degrees right of the
+    # first camera, outside its 65-degree field), and chair_1's new place only at the edge of
+    # v2's turn, so only its removal is observed.
+    seen = {c["object"]: c["observed"] for c in site["changes"]}
+    assert seen["bin_1"]["from"]["seen"] == 0.0
+    assert {c["object"]: c["expected"] for c in site["changes"]} == {
+        "box_1": "moved", "bin_1": "unobserved", "chair_1": "removed", "box_3": "added", "chair_2": "added"}
     v1 = {o["name"] for o in json.loads((small_drive / "v1" / "drive.json").read_text())["objects"]}
     v2 = {o["name"] for o in json.loads((small_drive / "v2" / "drive.json").read_text())["objects"]}
     assert v1 - v2 == {"bin_1"} and v2 - v1 == {"box_3", "chair_2"}
