@@ -178,4 +178,67 @@ MIGRATIONS += (
     )),
 )
 
+MIGRATIONS += (
+    Migration(4, "compare stage: registrations of version pairs, their change objects; annotations of a comparison", (
+        """CREATE TABLE comparisons (
+            version_a INTEGER NOT NULL,       -- the reference: B is brought into A's world frame
+            version_b INTEGER NOT NULL,
+            run_id INTEGER NOT NULL,
+            status VARCHAR NOT NULL CHECK (status IN ('registered', 'refused')),
+            a_from_b DOUBLE[16] NOT NULL,     -- row-major rigid transform, metres
+            inlier_share DOUBLE NOT NULL,
+            residual_m DOUBLE,
+            reason VARCHAR,                   -- why the registration was refused
+            states_path VARCHAR,              -- npz of per-point states, relative to B's version folder
+            registration JSON NOT NULL,       -- every figure of the registration
+            summary JSON NOT NULL,            -- counts, timings
+            PRIMARY KEY (version_a, version_b)
+        )""",
+        """CREATE TABLE change_objects (
+            version_a INTEGER NOT NULL,
+            version_b INTEGER NOT NULL,
+            change_id INTEGER NOT NULL,       -- 1, 2, ... by volume, largest first
+            kind VARCHAR NOT NULL CHECK (kind IN ('added', 'removed', 'moved')),
+            label VARCHAR NOT NULL,
+            box_min DOUBLE[3] NOT NULL,       -- A's world frame, metres (moved: the new place)
+            box_max DOUBLE[3] NOT NULL,
+            from_min DOUBLE[3],               -- moved: where it was
+            from_max DOUBLE[3],
+            distance_m DOUBLE,                -- moved: how far
+            volume_m3 DOUBLE NOT NULL,
+            points INTEGER NOT NULL,
+            frames_a INTEGER[] NOT NULL,      -- frames of A / B that show it best, best first
+            frames_b INTEGER[] NOT NULL,
+            outline JSON NOT NULL,            -- [[x, y], ...] footprint, counter-clockwise
+            PRIMARY KEY (version_a, version_b, change_id)
+        )""",
+        # Annotations get the other version of a comparison, the change they mark, a kind for
+        # notes without a drawing (BCF topics), and what a BCF import carried that mapreview
+        # does not model (kept for the next export). The kind's CHECK changes, so the table is
+        # rebuilt.
+        """CREATE TABLE annotations_v4 (
+            annotation_id VARCHAR PRIMARY KEY,
+            version_id INTEGER NOT NULL,
+            kind VARCHAR NOT NULL CHECK (kind IN ('polyline', 'polygon', 'freehand', 'measurement', 'note')),
+            points JSON NOT NULL,
+            title VARCHAR NOT NULL,
+            note VARCHAR,
+            status VARCHAR NOT NULL,
+            category VARCHAR,
+            author VARCHAR NOT NULL,
+            camera JSON,
+            created_at TIMESTAMP NOT NULL,
+            updated_at TIMESTAMP NOT NULL,
+            deleted_at TIMESTAMP,
+            compare_version VARCHAR,          -- the other version when drawn in a comparison
+            change_id INTEGER,                -- the change object it marks
+            bcf JSON                          -- BCF fields kept from an import (comments, viewpoints, ...)
+        )""",
+        """INSERT INTO annotations_v4 SELECT annotation_id, version_id, kind, points, title, note, status, category,
+            author, camera, created_at, updated_at, deleted_at, NULL, NULL, NULL FROM annotations""",
+        "DROP TABLE annotations",
+        "ALTER TABLE annotations_v4 RENAME TO annotations",
+    )),
+)
+
 LATEST = MIGRATIONS[-1].version

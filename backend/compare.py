@@ -1,0 +1,242 @@
+"""The ``compare`` stage: register version B of a site into version A's world frame, find
+what changed (visibility-aware), and store the comparison and its change objects.
+
+Recorded as a run of B's stage ``compare`` whose config names the reference A. Writes
+``B/compare-XXXXXXXX/states-A.npz`` (per analysed point of each map: position in A's frame,
+label, state, distance to the other map) and one ``comparisons`` row with its
+``change_objects``, in one transaction. A refused registration is stored too (status
+``refused`` with its reason), so the viewer and ``eval`` can say why.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import duckdb
+import numpy as np
+
+from backend.depth import read_depth_png
+from backend.errors import MapreviewError
+from backend.plyio import read_ply
+from backend.stage import Stage, StageContext, config_dict, run_folder
+from backend.workspace import Workspace
+from perception.labels import Label
+from reconstruction.changes import ChangeConfig, ChangeObject, DepthView, change_objects, downsample, surface_states
+from reconstruction.register import RegisterConfig, Registration, register
+
+COMPARE_PREFIX = "compare-"
+#: What the registration fits: the surfaces that rarely move.
+STRUCTURE = (Label.FLOOR, Label.WALL)
+
+
+@dataclass(frozen=True)
+class CompareConfig:
+    """Settings of the compare stage; ``reference`` is version A (the stage runs for B)."""
+
+    reference: str = ""
+    register: RegisterConfig = field(default_factory=RegisterConfig)
+    changes: ChangeConfig = field(default_factory=ChangeConfig)
+
+
+@dataclass
+class Comparison:
+    """A stored comparison of site/B against site/A (everything in A's world frame)."""
+
+    site: str
+    version_a: str
+    version_b: str
+    status: str  #: "registered" or "refused"
+    a_from_b: np.ndarray  #: (4, 4)
+    registration: dict
+    reason: str | None
+    changes: list[ChangeObject]
+    states_path: Path | None  #: absolute, None when refused
+    summary: dict
+
+    def states(self) -> dict[str, dict[str, np.ndarray]]:
+        """``{"a": ..., "b": ...}``, each ``xyz`` (N, 3) A's frame, ``labels``, ``state``, ``distance_m``."""
+        if self.states_path is None:
+            raise MapreviewError(f"{self.site}: {self.version_b} was not registered to {self.version_a}: {self.reason}")
+        with np.load(self.states_path) as z:
+            return {s: {k: z[f"{s}_{k}"] for k in ("xyz", "labels", "state", "distance_m")} for s in ("a", "b")}
+
+
+def _map_row(con: duckdb.DuckDBPyConnection, store, site: str, version: str) -> tuple[int, int, str]:
+    vid = store.require_version(con, site, version)
+    row = con.execute("SELECT run_id, mesh_path FROM maps WHERE version_id = ?", [vid]).fetchone()
+    if row is None:
+        raise MapreviewError(f"{site}/{version} has no fused map yet; run `mapreview process {site} {version}` first")
+    return vid, int(row[0]), row[1]
+
+
+def _views(workspace: Workspace, con: duckdb.DuckDBPyConnection, site: str, version: str, vid: int,
+           world_from_own: np.ndarray) -> list[DepthView]:
+    rows = con.execute("SELECT d.frame_idx, d.depth_path, d.depth_unit, d.K, f.cam_from_world FROM depth_maps d "
+                       "JOIN frames f ON f.version_id = d.version_id AND f.idx = d.frame_idx "
+                       "WHERE d.version_id = ? AND f.registered ORDER BY d.frame_idx", [vid]).fetchall()
+    folder = workspace.version_dir(site, version)
+    own_from_world = np.linalg.inv(world_from_own)
+    views = []
+    for idx, path, unit, K, pose in rows:
+        T = np.eye(4)
+        T[:3] = np.asarray(pose, float).reshape(3, 4)
+        views.append(DepthView(int(idx), read_depth_png(folder / path, unit), np.asarray(K, float).reshape(3, 3),
+                               T @ own_from_world))
+    return views
+
+
+def is_done(ctx: StageContext) -> bool:
+    store = ctx.store
+    with store.reader() as con:
+        last = store.last_run(con, ctx.site, ctx.version, "compare")
+        fuses = [store.last_run(con, ctx.site, v, "fuse") for v in (ctx.config.reference, ctx.version)]
+        if last is None or last["config"] != config_dict(ctx.config):
+            return False
+        if any(f is None or f["run_id"] > last["run_id"] for f in fuses):
+            return False
+        vid_a = store.version_id(con, ctx.site, ctx.config.reference)
+        vid_b = store.version_id(con, ctx.site, ctx.version)
+        return con.execute("SELECT 1 FROM comparisons WHERE version_a = ? AND version_b = ? AND run_id = ?",
+                           [vid_a, vid_b, last["run_id"]]).fetchone() is not None
+
+
+def run(ctx: StageContext) -> dict:
+    cfg: CompareConfig = ctx.config
+    site, name_a, name_b = ctx.site, cfg.reference, ctx.version
+    if name_a == name_b:
+        raise MapreviewError(f"{site}/{name_b}: a version cannot be compared with itself; name another version of {site}")
+    store, ws = ctx.store, ctx.workspace
+    t0 = time.perf_counter()
+    with store.reader() as con:
+        vid_a, _, mesh_a = _map_row(con, store, site, name_a)
+        vid_b, _, mesh_b = _map_row(con, store, site, name_b)
+    map_a = read_ply(ws.version_dir(site, name_a) / mesh_a)
+    map_b = read_ply(ws.version_dir(site, name_b) / mesh_b)
+    bar = ctx.progress(3, f"compare with {name_a}", unit="step")
+    try:
+        bar.set_description(f"{site}/{name_b} compare: registering to {name_a}")
+        reg = register(map_a.xyz[np.isin(map_a.labels, STRUCTURE)], map_b.xyz[np.isin(map_b.labels, STRUCTURE)],
+                       cfg.register)
+        bar.update()
+        seconds = {"register": time.perf_counter() - t0}
+        objects: list[ChangeObject] = []
+        states = None
+        if reg.accepted:
+            bar.set_description(f"{site}/{name_b} compare: visibility")
+            t1 = time.perf_counter()
+            with store.reader() as con:
+                views_a = _views(ws, con, site, name_a, vid_a, np.eye(4))
+                views_b = _views(ws, con, site, name_b, vid_b, reg.a_from_b)
+            xyz_a, lab_a = downsample(map_a.xyz, map_a.labels, cfg.changes.voxel_m)
+            xyz_b, lab_b = downsample(map_b.xyz @ reg.a_from_b[:3, :3].T + reg.a_from_b[:3, 3], map_b.labels,
+                                      cfg.changes.voxel_m)
+            sa, a_by_b = surface_states(xyz_a, lab_a, xyz_b, views_b, cfg.changes)
+            sb, b_by_a = surface_states(xyz_b, lab_b, xyz_a, views_a, cfg.changes)
+            _, a_by_a = surface_states(xyz_a, lab_a, xyz_a[:1], views_a, cfg.changes)
+            _, b_by_b = surface_states(xyz_b, lab_b, xyz_b[:1], views_b, cfg.changes)
+            bar.update()
+            seconds["visibility"] = time.perf_counter() - t1
+            bar.set_description(f"{site}/{name_b} compare: change objects")
+            t2 = time.perf_counter()
+            objects = change_objects(sa, sb, a_by_a, a_by_b, b_by_b, b_by_a, [v.idx for v in views_a],
+                                     [v.idx for v in views_b], cfg.changes)
+            seconds["objects"] = time.perf_counter() - t2
+            states = (sa, sb)
+        bar.update()
+    finally:
+        bar.close()
+    seconds["total"] = time.perf_counter() - t0
+    kinds = {k: sum(o.kind == k for o in objects) for k in ("added", "removed", "moved")}
+    summary = {"reference": name_a, "status": "registered" if reg.accepted else "refused", "reason": reg.reason,
+               "registration": reg.to_dict(), "changes": kinds, "seconds": seconds}
+    if states is not None:
+        summary["unobserved_share"] = {s: float((st.state == 2).mean()) for s, st in zip("ab", states)}
+    if not reg.accepted:
+        ctx.note(f"{name_b} not registered to {name_a}: {reg.reason}")
+    with run_folder(ctx.version_dir, f"{COMPARE_PREFIX}{name_a}-",
+                    stale=lambda p: p.name.startswith(f"{COMPARE_PREFIX}{name_a}-")) as out:
+        states_rel = None
+        if states is not None:
+            np.savez_compressed(out / "states.npz", **{f"{s}_{k}": getattr(st, k) for s, st in zip("ab", states)
+                                                       for k in ("xyz", "labels", "state", "distance_m")})
+            states_rel = f"{out.name}/states.npz"
+
+        def write(con: duckdb.DuckDBPyConnection, run_id: int) -> None:
+            con.execute("DELETE FROM comparisons WHERE version_a = ? AND version_b = ?", [vid_a, vid_b])
+            con.execute("DELETE FROM change_objects WHERE version_a = ? AND version_b = ?", [vid_a, vid_b])
+            con.execute("INSERT INTO comparisons VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                        [vid_a, vid_b, run_id, summary["status"], reg.a_from_b.ravel().tolist(), reg.inlier_share,
+                         reg.residual_m if np.isfinite(reg.residual_m) else None, reg.reason, states_rel,
+                         json.dumps(reg.to_dict()), json.dumps(summary)])
+            for k, o in enumerate(objects, start=1):
+                con.execute("INSERT INTO change_objects VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                            [vid_a, vid_b, k, o.kind, o.label, o.box_min.tolist(), o.box_max.tolist(),
+                             None if o.from_min is None else o.from_min.tolist(),
+                             None if o.from_max is None else o.from_max.tolist(), o.distance_m, o.volume_m3,
+                             o.points, o.frames_a, o.frames_b, json.dumps(o.outline.tolist())])
+
+        ctx.commit(write, summary)
+    return summary
+
+
+COMPARE = Stage("compare", CompareConfig, run, is_done)
+
+
+def previous_version(workspace: Workspace, site: str, version: str) -> str | None:
+    """The newest version of ``site`` created before ``version`` that has a fused map, or None."""
+    with workspace.store().version_reader(site, version) as (con, vid):
+        row = con.execute(
+            "SELECT v.name FROM versions v JOIN versions me ON me.site_id = v.site_id AND me.version_id = ? "
+            "JOIN maps m ON m.version_id = v.version_id WHERE v.version_id <> me.version_id AND "
+            "(v.created_at, v.version_id) < (me.created_at, me.version_id) ORDER BY v.created_at DESC, v.version_id DESC "
+            "LIMIT 1", [vid]).fetchone()
+    return None if row is None else row[0]
+
+
+def compare_versions(workspace: Workspace, site: str, version_a: str, version_b: str, *, force: bool = False,
+                     config: CompareConfig | None = None) -> dict | None:
+    """Run the compare stage for site/B against site/A (skipped when current; None then).
+
+    Raises:
+        MapreviewError: a version is missing or not fused, A is B, or the stage failed.
+    """
+    from dataclasses import replace
+
+    from backend.stage import run_stage
+    from backend.workspace import check_name
+
+    check_name("site", site)
+    if version_a == version_b:
+        raise MapreviewError(f"{site}/{version_b}: a version cannot be compared with itself; name two versions")
+    store = workspace.store()
+    with store.reader() as con:
+        for v in (version_a, version_b):
+            _map_row(con, store, site, v)
+    cfg = replace(config or CompareConfig(), reference=version_a)
+    return run_stage(StageContext(workspace, site, version_b, "compare", cfg, force=force), COMPARE)
+
+
+def load_comparison(workspace: Workspace, site: str, version_a: str, version_b: str) -> Comparison | None:
+    """The stored comparison of site/B against site/A, or None when they were not compared."""
+    store = workspace.store()
+    with store.reader() as con:
+        vid_a = store.require_version(con, site, version_a)
+        vid_b = store.require_version(con, site, version_b)
+        row = con.execute("SELECT status, a_from_b, registration, reason, states_path, summary FROM comparisons "
+                          "WHERE version_a = ? AND version_b = ?", [vid_a, vid_b]).fetchone()
+        if row is None:
+            return None
+        objs = con.execute("SELECT kind, label, box_min, box_max, volume_m3, points, frames_a, frames_b, from_min, "
+                           "from_max, distance_m, outline FROM change_objects WHERE version_a = ? AND version_b = ? "
+                           "ORDER BY change_id", [vid_a, vid_b]).fetchall()
+    changes = [ChangeObject(k, lab, np.asarray(lo), np.asarray(hi), vol, n, list(fa), list(fb),
+                            None if f0 is None else np.asarray(f0), None if f1 is None else np.asarray(f1), d,
+                            np.asarray(json.loads(out), float).reshape(-1, 2))
+               for k, lab, lo, hi, vol, n, fa, fb, f0, f1, d, out in objs]
+    status, T, reg, reason, states, summary = row
+    path = workspace.version_dir(site, version_b) / states if states else None
+    return Comparison(site, version_a, version_b, status, np.asarray(T, float).reshape(4, 4), json.loads(reg), reason,
+                      changes, path, json.loads(summary))

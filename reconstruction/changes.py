@@ -1,0 +1,274 @@
+"""Visibility-aware change detection between two registered map versions, and change objects.
+
+All geometry is in A's world frame (Z up, metres); B's points and cameras are mapped there by
+the registration first.
+
+**Per point** (:func:`surface_states`): a point of one map is tested against the other drive's
+depth maps. Each of the other frames that has the point in view and a depth at its pixel votes:
+*present* when its depth agrees with the point's (within ``max(depth_tol_m, depth_tol_rel x
+depth)``), *free* when it saw beyond the point (the place is empty in the other version);
+a depth in front of the point (an occluder) is no vote. A point is
+
+- ``UNOBSERVED`` when no frame of the other drive voted (it never looked there, or only at
+  something in front): never shown or counted as a change;
+- ``CHANGED`` when at least ``min_free_votes`` frames saw through it, free votes outnumber
+  present ones by ``free_ratio``, and the other map has no surface within ``distance_m``;
+- ``SAME`` otherwise.
+
+A's changed points are *removed* surface, B's are *added* surface.
+
+**Change objects** (:func:`change_objects`): the changed points between ``min_height_m`` and
+``max_height_m`` above the floor are clustered (DBSCAN, ``cluster_eps_m``), clusters whose
+footprints lie within ``merge_gap_m`` are united (the parts of one object), and small ones go.
+A removed and an added object of the same label, similar height and footprint area within
+``max_move_m`` pair up as one *moved* object (closest pairs first).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import ConvexHull, QhullError, cKDTree
+from sklearn.cluster import DBSCAN
+
+from perception.labels import Label
+
+SAME, CHANGED, UNOBSERVED = 0, 1, 2
+
+
+@dataclass(frozen=True)
+class ChangeConfig:
+    """Settings of change detection. Lengths in metres."""
+
+    voxel_m: float = 0.03  #: the points analysed: each map voxel-downsampled to this
+    depth_tol_m: float = 0.06
+    depth_tol_rel: float = 0.04
+    depth_max_m: float = 6.0  #: other frames' depths beyond this do not vote (stereo is poor there)
+    min_free_votes: int = 2
+    free_ratio: float = 2.0  #: free votes at least this many times the present ones
+    distance_m: float = 0.1  #: no surface of the other map within this
+    min_height_m: float = 0.05  #: above the floor (z = 0): the floor itself never changes here
+    max_height_m: float = 2.2  #: below the ceiling
+    cluster_eps_m: float = 0.1
+    #: Clusters whose footprints are this close are one object (its parts).
+    merge_gap_m: float = 0.4
+    min_cluster_points: int = 60
+    min_extent_m: float = 0.15  #: the largest side of a change object's box
+    #: An object stands on the floor: its lowest changed point is at most this high.
+    max_base_m: float = 0.3
+    max_move_m: float = 5.0
+    #: Pairing a removed and an added object as a move: height ratio and footprint-area ratio.
+    min_height_ratio: float = 0.45
+    min_area_ratio: float = 0.1
+
+
+@dataclass
+class DepthView:
+    """One frame of a drive, for visibility tests: depth (H, W) float32 metres, NaN or 0 unknown;
+    K (3, 3) of that size; cam_from_world (3, 4) or (4, 4) in A's world frame."""
+
+    idx: int
+    depth: np.ndarray
+    K: np.ndarray
+    cam_from_world: np.ndarray
+
+
+@dataclass
+class SurfaceStates:
+    """Per point of one map against the other drive: (N,) arrays."""
+
+    xyz: np.ndarray  #: (N, 3) float32, A's world frame
+    labels: np.ndarray  #: (N,) uint8 Label
+    state: np.ndarray  #: (N,) uint8: SAME, CHANGED or UNOBSERVED
+    distance_m: np.ndarray  #: (N,) float32 distance to the other map's nearest point
+    free_votes: np.ndarray  #: (N,) int16
+    present_votes: np.ndarray  #: (N,) int16
+
+
+def _votes(xyz: np.ndarray, views: Sequence[DepthView], cfg: ChangeConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Free and present votes per point, and (V, N)-free per-view counts for the best frames."""
+    free = np.zeros(len(xyz), np.int16)
+    present = np.zeros(len(xyz), np.int16)
+    looked = np.zeros((len(views), len(xyz)), bool)
+    for k, v in enumerate(views):
+        T = np.asarray(v.cam_from_world, float)
+        pc = xyz @ T[:3, :3].T.astype(np.float32) + T[:3, 3].astype(np.float32)
+        z = pc[:, 2]
+        ok = z > 0.1
+        idx = np.flatnonzero(ok)
+        uv = (pc[idx] / z[idx, None]) @ np.asarray(v.K, np.float32).T
+        u, w = np.floor(uv[:, 0]).astype(np.int64), np.floor(uv[:, 1]).astype(np.int64)
+        h, wd = v.depth.shape
+        inside = (u >= 0) & (u < wd) & (w >= 0) & (w < h)
+        idx, u, w = idx[inside], u[inside], w[inside]
+        d = v.depth[w, u]
+        known = np.isfinite(d) & (d > 0) & (d < cfg.depth_max_m)
+        idx, d = idx[known], d[known]
+        zi = z[idx]
+        tol = np.maximum(cfg.depth_tol_m, cfg.depth_tol_rel * zi)
+        is_present = np.abs(d - zi) <= tol
+        is_free = d > zi + tol
+        present[idx[is_present]] += 1
+        free[idx[is_free]] += 1
+        looked[k, idx[is_present | is_free]] = True
+    return free, present, looked
+
+
+def downsample(xyz: np.ndarray, labels: np.ndarray, voxel_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """One point per occupied voxel (the first of each), with its label: (M, 3), (M,)."""
+    keys = np.floor(xyz / voxel_m).astype(np.int64)
+    _, first = np.unique(keys, axis=0, return_index=True)
+    first.sort()
+    return xyz[first].astype(np.float32), labels[first]
+
+
+def surface_states(xyz: np.ndarray, labels: np.ndarray, other_xyz: np.ndarray, other_views: Sequence[DepthView],
+                   cfg: ChangeConfig = ChangeConfig()) -> tuple[SurfaceStates, np.ndarray]:
+    """The state of each point of a map against the other version (module doc).
+
+    Args:
+        xyz, labels: (N, 3) points and (N,) labels of the map tested, A's frame.
+        other_xyz: (M, 3) the other map's points, A's frame.
+        other_views: the other drive's depth maps, posed in A's frame.
+    Returns:
+        The states, and (V, N) bool: which of ``other_views`` looked at each point.
+    """
+    free, present, looked = _votes(xyz, other_views, cfg)
+    distance = cKDTree(other_xyz).query(xyz, distance_upper_bound=1.0)[0].astype(np.float32) if len(other_xyz) else \
+        np.full(len(xyz), np.inf, np.float32)
+    state = np.full(len(xyz), SAME, np.uint8)
+    state[(free + present) == 0] = UNOBSERVED
+    changed = (free >= cfg.min_free_votes) & (free >= cfg.free_ratio * present) & (distance > cfg.distance_m)
+    state[changed] = CHANGED
+    return SurfaceStates(xyz, labels, state, distance, free, present), looked
+
+
+@dataclass
+class ChangeObject:
+    """A changed object. Boxes are (min (3,), max (3,)) in A's frame, metres."""
+
+    kind: str  #: "added", "removed" or "moved"
+    label: str  #: the majority map label of its points
+    box_min: np.ndarray  #: where it is now (moved: its new place; removed: where it was)
+    box_max: np.ndarray
+    volume_m3: float  #: the box's footprint area x its top height above the floor
+    points: int
+    #: Frames of A and of B that show the place best (most of its points in view), best first.
+    frames_a: list[int] = field(default_factory=list)
+    frames_b: list[int] = field(default_factory=list)
+    #: Moved objects: the box where it was, and how far its centre moved (m).
+    from_min: np.ndarray | None = None
+    from_max: np.ndarray | None = None
+    distance_m: float | None = None
+    #: (K, 2) footprint outline (convex hull in the floor plane), counter-clockwise.
+    outline: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+
+    @property
+    def centre(self) -> np.ndarray:
+        return (self.box_min + self.box_max) / 2
+
+    @property
+    def size(self) -> np.ndarray:
+        return self.box_max - self.box_min
+
+
+def _hull(xy: np.ndarray) -> np.ndarray:
+    try:
+        return xy[ConvexHull(xy).vertices]
+    except (QhullError, ValueError):
+        lo, hi = xy.min(axis=0), xy.max(axis=0)
+        return np.array([lo, [hi[0], lo[1]], hi, [lo[0], hi[1]]])
+
+
+def _clusters(states: SurfaceStates, kind: str, own_looked: np.ndarray, other_looked: np.ndarray,
+              own_idx: Sequence[int], other_idx: Sequence[int], cfg: ChangeConfig) -> list[ChangeObject]:
+    sel = np.flatnonzero((states.state == CHANGED) & (states.xyz[:, 2] > cfg.min_height_m)
+                         & (states.xyz[:, 2] < cfg.max_height_m))
+    if len(sel) < cfg.min_cluster_points:
+        return []
+    ids = DBSCAN(eps=cfg.cluster_eps_m, min_samples=5).fit_predict(states.xyz[sel])
+    out = []
+    for members in _merge_parts([sel[ids == c] for c in np.unique(ids[ids >= 0])], states.xyz, cfg.merge_gap_m):
+        if len(members) < cfg.min_cluster_points:
+            continue
+        p = states.xyz[members]
+        lo, hi = p.min(axis=0), p.max(axis=0)
+        if (hi - lo).max() < cfg.min_extent_m or lo[2] > cfg.max_base_m:
+            continue
+        lo = np.r_[lo[:2], 0.0]  # it stands on the floor
+        labs, counts = np.unique(states.labels[members], return_counts=True)
+        label = Label(int(labs[np.argmax(counts)])).name.lower()
+        best_own = np.argsort(-own_looked[:, members].sum(axis=1), kind="stable")
+        best_other = np.argsort(-other_looked[:, members].sum(axis=1), kind="stable")
+        frames_own = [int(own_idx[k]) for k in best_own[:3] if own_looked[k, members].any()]
+        frames_other = [int(other_idx[k]) for k in best_other[:3] if other_looked[k, members].any()]
+        fa, fb = (frames_own, frames_other) if kind == "removed" else (frames_other, frames_own)
+        out.append(ChangeObject(kind, label, lo.astype(float), hi.astype(float),
+                                float(np.prod(hi[:2] - lo[:2]) * hi[2]), len(members), fa, fb,
+                                outline=_hull(p[:, :2].astype(float))))
+    return out
+
+
+def _merge_parts(parts: list[np.ndarray], xyz: np.ndarray, gap_m: float) -> list[np.ndarray]:
+    """Unite clusters whose footprints (boxes in the floor plane) are within ``gap_m``: the parts
+    of one object (a chair's legs, seen apart where the views between them are missing)."""
+    boxes = [(xyz[m, :2].min(axis=0), xyz[m, :2].max(axis=0)) for m in parts]
+    owner = list(range(len(parts)))
+
+    def root(i: int) -> int:
+        while owner[i] != i:
+            i = owner[i]
+        return i
+
+    for i in range(len(parts)):
+        for j in range(i + 1, len(parts)):
+            gap = np.maximum(boxes[i][0] - boxes[j][1], boxes[j][0] - boxes[i][1]).max()
+            if gap < gap_m:
+                owner[root(j)] = root(i)
+    groups: dict[int, list[np.ndarray]] = {}
+    for i, m in enumerate(parts):
+        groups.setdefault(root(i), []).append(m)
+    return [np.concatenate(g) for g in groups.values()]
+
+
+def _pair_moves(removed: list[ChangeObject], added: list[ChangeObject], cfg: ChangeConfig) -> list[ChangeObject]:
+    pairs = []
+    for i, r in enumerate(removed):
+        for j, a in enumerate(added):
+            d = float(np.linalg.norm(r.centre[:2] - a.centre[:2]))
+            hr = min(r.size[2], a.size[2]) / max(r.size[2], a.size[2], 1e-6)
+            area = [float(np.prod(o.size[:2])) for o in (r, a)]
+            ar = min(area) / max(max(area), 1e-9)
+            if d <= cfg.max_move_m and r.label == a.label and hr >= cfg.min_height_ratio and ar >= cfg.min_area_ratio:
+                pairs.append((d, i, j))
+    used_r, used_a, moved = set(), set(), []
+    for d, i, j in sorted(pairs):
+        if i in used_r or j in used_a:
+            continue
+        used_r.add(i)
+        used_a.add(j)
+        r, a = removed[i], added[j]
+        moved.append(ChangeObject("moved", a.label, a.box_min, a.box_max, a.volume_m3, r.points + a.points,
+                                  r.frames_a or a.frames_a, a.frames_b or r.frames_b, r.box_min, r.box_max, d,
+                                  a.outline))
+    rest = [r for i, r in enumerate(removed) if i not in used_r] + [a for j, a in enumerate(added) if j not in used_a]
+    return moved + rest
+
+
+def change_objects(a: SurfaceStates, b: SurfaceStates, a_looked_by_a: np.ndarray, a_looked_by_b: np.ndarray,
+                   b_looked_by_b: np.ndarray, b_looked_by_a: np.ndarray, frames_a: Sequence[int],
+                   frames_b: Sequence[int], cfg: ChangeConfig = ChangeConfig()) -> list[ChangeObject]:
+    """Cluster A's changed points into removed objects and B's into added ones; pair moves.
+
+    Args:
+        a, b: the states of A's points (against B) and of B's (against A).
+        a_looked_by_a: (len(frames_a), N_a) which of A's own frames saw each of A's points; the
+            other three likewise. They choose the frames that show each object best.
+        frames_a, frames_b: the frame indices of the views, in order.
+    """
+    removed = _clusters(a, "removed", a_looked_by_a, a_looked_by_b, frames_a, frames_b, cfg)
+    added = _clusters(b, "added", b_looked_by_b, b_looked_by_a, frames_b, frames_a, cfg)
+    objs = _pair_moves(removed, added, cfg)
+    return sorted(objs, key=lambda o: -o.volume_m3)
