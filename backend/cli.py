@@ -135,6 +135,13 @@ def cmd_export(args: argparse.Namespace) -> int:
     from backend.export import export_map, parse_labels
 
     ws = Workspace.resolve(args.workspace)
+    if args.format == "bcf":
+        from backend.bcf import export_bcf
+
+        out = export_bcf(ws, args.site, args.version, Path(args.out).expanduser(), bcf_version=args.bcf_version,
+                         overwrite=args.force)
+        print(out)
+        return 0
     files = export_map(ws, args.site, args.version, args.format, Path(args.out).expanduser(), overwrite=args.force,
                        labels=parse_labels(args.labels), max_faces=args.max_faces)
     for f in files:
@@ -154,7 +161,32 @@ def cmd_process(args: argparse.Namespace) -> int:
                "perceive": PerceiveConfig(perception=_perception_config(args))}
     results = process(ws, args.site, args.version, configs=configs, force=tuple(args.force or ()), until=args.until)
     for name, summary in results.items():
-        print(f"{args.site}/{args.version} {name}: " + ("already done" if summary is None else "done"))
+        text = "already done" if summary is None else "done"
+        if name == "compare" and summary is not None:
+            text = (f"with {summary['reference']}: " + (", ".join(f"{n} {k}" for k, n in summary["changes"].items())
+                    if summary["status"] == "registered" else f"not registered ({summary['reason']})"))
+        print(f"{args.site}/{args.version} {name}: {text}")
+    return 0
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from backend.compare import compare_versions, format_comparison, load_comparison
+
+    ws = Workspace.resolve(args.workspace)
+    summary = compare_versions(ws, args.site, args.a, args.b, force=args.force)
+    comparison = load_comparison(ws, args.site, args.a, args.b)
+    print(format_comparison(comparison) + ("" if summary is not None else "\n(already compared; --force to redo)"))
+    if comparison.status != "registered":
+        raise MapreviewError(f"{args.site}/{args.b} cannot be registered to {args.a}: {comparison.reason}")
+    return 0
+
+
+def cmd_import_bcf(args: argparse.Namespace) -> int:
+    from backend.bcf import import_bcf
+
+    ws = Workspace.resolve(args.workspace)
+    result = import_bcf(ws, args.site, args.version, Path(args.file).expanduser())
+    print(f"{args.file}: {result.added} topics added, {result.updated} updated in {args.site}/{args.version}")
     return 0
 
 
@@ -194,6 +226,16 @@ def _perception_config(args: argparse.Namespace):
 def cmd_eval(args: argparse.Namespace) -> int:
     from backend.evaluate import eval_poses, format_poses
 
+    if args.kind == "changes":
+        from backend.evaluate_changes import eval_changes, format_changes
+
+        result = eval_changes(Workspace.resolve(args.workspace), args.dataset or "demo")
+        print(format_changes(result))
+        if args.json:
+            Path(args.json).write_text(json.dumps(result, indent=1))
+        return 0
+    if args.dataset is None:
+        raise MapreviewError(f"eval {args.kind} needs a DATASET folder")
     dataset = Path(args.dataset).expanduser().resolve()
     if args.kind == "fusion":
         from backend.evaluate_fusion import eval_fusion, format_fusion
@@ -381,7 +423,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("export", parents=[common], help="write the fused map of SITE/VERSION as GLB or PLY")
     p.add_argument("site")
     p.add_argument("version")
-    p.add_argument("--format", choices=("glb", "ply"), required=True)
+    p.add_argument("--format", choices=("glb", "ply", "bcf"), required=True)
+    p.add_argument("--bcf-version", choices=("2.1", "3.0"), default="2.1", help="BCF: the version written (default 2.1)")
     p.add_argument("--out", required=True, metavar="PATH",
                    help="the file to write (PLY: also PATH.points.ply; both: a PATH.json sidecar)")
     p.add_argument("--labels", metavar="LIST", help="only these labels, e.g. floor,wall (default: all)")
@@ -390,6 +433,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="replace existing files")
     p.set_defaults(func=cmd_export)
 
+    p = sub.add_parser("compare", parents=[common],
+                       help="register SITE/B into SITE/A's frame and find what changed (added, removed, moved)")
+    p.add_argument("site")
+    p.add_argument("a", help="the reference version")
+    p.add_argument("b", help="the version compared with it")
+    p.add_argument("--force", action="store_true", help="compare again even when done")
+    p.set_defaults(func=cmd_compare)
+
+    p = sub.add_parser("import-bcf", parents=[common], help="read a BCF file's topics as annotations of SITE/VERSION")
+    p.add_argument("site")
+    p.add_argument("version")
+    p.add_argument("file", help="a .bcf / .bcfzip file (BCF 2.1 or 3.0)")
+    p.set_defaults(func=cmd_import_bcf)
+
     p = sub.add_parser("frames", parents=[common], help="list the frames of SITE/VERSION (pose, points, reason)")
     p.add_argument("site")
     p.add_argument("version")
@@ -397,11 +454,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_frames)
 
     p = sub.add_parser("eval", parents=[common], help="measure a stage against ground truth")
-    p.add_argument("kind", choices=("poses", "floor", "vp", "obstacles", "fusion"))
-    p.add_argument("dataset", help="poses: a sequence folder (frame-N.color.*, frame-N.pose.txt, "
+    p.add_argument("kind", choices=("poses", "floor", "vp", "obstacles", "fusion", "changes"))
+    p.add_argument("dataset", nargs="?", help="poses: a sequence folder (frame-N.color.*, frame-N.pose.txt, "
                                    "camera-intrinsics.txt); floor: images/ + masks/ [+ ignore_masks/]; vp: York Urban "
                                    "(ground_truth.json + images/); obstacles: a labelled image folder (labels.csv); "
-                                   "fusion: a sequence folder with frame-N.depth.png")
+                                   "fusion: a sequence folder with frame-N.depth.png; changes: a synthetic SITE of the "
+                                   "workspace (demo, random-SEED), its first and last versions")
     p.add_argument("--stride", type=int, default=1, help="every Nth frame")
     p.add_argument("--limit", type=int, default=None, help="at most N frames (after the stride)")
     p.add_argument("--json", metavar="PATH", help="also write the figures as JSON")

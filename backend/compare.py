@@ -240,3 +240,25 @@ def load_comparison(workspace: Workspace, site: str, version_a: str, version_b: 
     path = workspace.version_dir(site, version_b) / states if states else None
     return Comparison(site, version_a, version_b, status, np.asarray(T, float).reshape(4, 4), json.loads(reg), reason,
                       changes, path, json.loads(summary))
+
+
+def format_comparison(c: Comparison) -> str:
+    """A readable report of a comparison: the registration, then one line per change object."""
+    reg = c.registration
+    lines = [f"{c.site}: {c.version_b} against {c.version_a}: {c.status}"
+             + (f" ({c.reason})" if c.reason else ""),
+             f"  registration: {reg['inlier_share']:.0%} of the floor and walls within "
+             f"{RegisterConfig().inlier_distance_m * 100:.0f} cm, residual {reg['residual_m'] * 100:.1f} cm, "
+             f"yaw {reg['yaw_deg']:.2f} deg, tilt {reg['tilt_deg']:.2f} deg, shift {reg['translation_m']:.3f} m "
+             f"(from {reg['start']})"]
+    if c.status == "registered":
+        lines.append(f"  {len(c.changes)} change objects; {c.summary['seconds']['total']:.1f} s")
+        lines.append(f"  {'#':>3}  {'change':<8} {'label':<9} {'centre x, y (m)':>16} {'size (m)':>17} {'m3':>6}  "
+                     f"{'moved':>6}  frames A / B")
+        for k, o in enumerate(c.changes, start=1):
+            cx, cy = o.centre[:2]
+            sx, sy, sz = o.size
+            moved = f"{o.distance_m:5.2f}m" if o.distance_m is not None else ""
+            lines.append(f"  {k:>3}  {o.kind:<8} {o.label:<9} {cx:7.2f}, {cy:7.2f} {sx:5.2f}x{sy:4.2f}x{sz:4.2f} "
+                         f"{o.volume_m3:6.3f}  {moved:>6}  {o.frames_a[:1]} / {o.frames_b[:1]}")
+    return "\n".join(lines)

@@ -1,13 +1,15 @@
 """The pipeline: its stages declared once, in order, and ``process`` to run what is not done.
 
-Order: ingest -> pose -> depth -> perceive -> fuse.
+Order: ingest -> pose -> depth -> perceive -> fuse, then compare (with the site's previous
+version, when it has one with a map).
 """
 
 from __future__ import annotations
 
-from dataclasses import fields
+from dataclasses import fields, replace
 from typing import Any
 
+from backend.compare import COMPARE, CompareConfig, previous_version
 from backend.depth import DEPTH
 from backend.errors import MapreviewError
 from backend.fuse import FUSE
@@ -21,10 +23,10 @@ STAGES: tuple[Stage, ...] = (INGEST, POSE, DEPTH, PERCEIVE, FUSE)
 
 
 def stage(name: str) -> Stage:
-    for s in STAGES:
+    for s in (*STAGES, COMPARE):
         if s.name == name:
             return s
-    raise MapreviewError(f"unknown stage {name!r}; the pipeline has: {', '.join(s.name for s in STAGES)}")
+    raise MapreviewError(f"unknown stage {name!r}; the pipeline has: {', '.join(s.name for s in (*STAGES, COMPARE))}")
 
 
 def stored_ingest_config(workspace: Workspace, site: str, version: str) -> IngestConfig:
@@ -62,5 +64,10 @@ def process(workspace: Workspace, site: str, version: str, *, configs: dict[str,
         ctx = StageContext(workspace, site, version, s.name, cfg, force=s.name in force)
         results[s.name] = run_stage(ctx, s)
         if s.name == until:
-            break
+            return results
+    reference = previous_version(workspace, site, version)
+    if reference is not None:
+        cfg = replace(configs.get("compare") or CompareConfig(), reference=reference)
+        ctx = StageContext(workspace, site, version, COMPARE.name, cfg, force=COMPARE.name in force)
+        results[COMPARE.name] = run_stage(ctx, COMPARE)
     return results

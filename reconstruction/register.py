@@ -9,7 +9,7 @@ drive's own alignment). The registration works on what rarely moves, the floor a
    construction, :mod:`reconstruction.align`), and a global registration by FPFH features and
    RANSAC (open3d), for drives that start elsewhere;
 3. each start is refined by point-to-plane ICP at shrinking distances; the one with the most
-   inliers wins;
+   inliers wins, and is refined to a similarity (each drive's metric scale has its own error);
 4. it is accepted only when enough of B's structure lies on A's (``inlier_share``), the
    residual is small and the tilt it implies is small: a drive of another building finds no
    such transform and is refused, with the figures that decided it.
@@ -43,19 +43,24 @@ class RegisterConfig:
     max_residual_m: float = 0.03
     #: ... and a tilt (angle between the two maps' up) of at most this.
     max_tilt_deg: float = 3.0
+    #: Refine to a similarity (a scale besides the rotation and translation) ...
+    estimate_scale: bool = True
+    #: ... and accept a scale at most this far from 1.
+    max_scale_change: float = 0.1
     seed: int = 0
 
 
 @dataclass
 class Registration:
-    """``a_from_b`` maps B's world frame into A's: x_A = R x_B + t (rigid, metres)."""
+    """``a_from_b`` maps B's world frame into A's: x_A = s R x_B + t (metres)."""
 
-    a_from_b: np.ndarray  #: (4, 4)
+    a_from_b: np.ndarray  #: (4, 4) similarity
     inlier_share: float  #: share of B's structure points within ``inlier_distance_m`` of A's
     residual_m: float  #: RMS point-to-plane distance of those inliers
     tilt_deg: float  #: angle between B's up, mapped into A, and A's up
     yaw_deg: float
     translation_m: float
+    scale: float  #: s: A's metres per B's
     start: str  #: "identity" or "fpfh": where the winning refinement started
     accepted: bool
     reason: str | None  #: why it was refused (None when accepted)
@@ -63,7 +68,7 @@ class Registration:
     def to_dict(self) -> dict:
         return {"a_from_b": self.a_from_b.tolist(), "inlier_share": self.inlier_share, "residual_m": self.residual_m,
                 "tilt_deg": self.tilt_deg, "yaw_deg": self.yaw_deg, "translation_m": self.translation_m,
-                "start": self.start, "accepted": self.accepted, "reason": self.reason}
+                "scale": self.scale, "start": self.start, "accepted": self.accepted, "reason": self.reason}
 
 
 def _cloud(xyz: np.ndarray, voxel_m: float) -> o3d.geometry.PointCloud:
@@ -105,6 +110,16 @@ def _global(src: o3d.geometry.PointCloud, dst: o3d.geometry.PointCloud, cfg: Reg
     return np.asarray(result.transformation)
 
 
+def _scale(src: o3d.geometry.PointCloud, dst: o3d.geometry.PointCloud, T: np.ndarray,
+           cfg: RegisterConfig) -> np.ndarray:
+    """T refined to a similarity: each drive's metric scale has its own error (the camera
+    height's), which a rigid fit leaves as metres of misfit at the far end of a long map."""
+    reg = o3d.pipelines.registration
+    return np.asarray(reg.registration_icp(
+        src, dst, cfg.icp_distances_m[-1], T, reg.TransformationEstimationPointToPoint(with_scaling=True),
+        reg.ICPConvergenceCriteria(max_iteration=cfg.icp_iterations)).transformation)
+
+
 def register(xyz_a: np.ndarray, xyz_b: np.ndarray, cfg: RegisterConfig = RegisterConfig()) -> Registration:
     """Register map B onto map A.
 
@@ -114,7 +129,7 @@ def register(xyz_a: np.ndarray, xyz_b: np.ndarray, cfg: RegisterConfig = Registe
         The best transform found, whether it is accepted, and why not.
     """
     if len(xyz_a) < 100 or len(xyz_b) < 100:
-        return Registration(np.eye(4), 0.0, math.inf, 0.0, 0.0, 0.0, "identity", False,
+        return Registration(np.eye(4), 0.0, math.inf, 0.0, 0.0, 0.0, 1.0, "identity", False,
                             f"too few structure points to register ({len(xyz_a)} in A, {len(xyz_b)} in B)")
     a, b = _cloud(xyz_a, cfg.voxel_m), _cloud(xyz_b, cfg.voxel_m)
     best = None
@@ -128,7 +143,11 @@ def register(xyz_a: np.ndarray, xyz_b: np.ndarray, cfg: RegisterConfig = Registe
         if start == "identity" and share >= 0.7:  # a clear fit already: no global search needed
             break
     start, T, share, rmse = best
-    tilt = math.degrees(math.acos(float(np.clip(T[2, 2], -1.0, 1.0))))
+    if cfg.estimate_scale:
+        T = _scale(b, a, T, cfg)
+        share, rmse = _score(b, a, T, cfg)
+    scale = float(np.cbrt(np.linalg.det(T[:3, :3])))
+    tilt = math.degrees(math.acos(float(np.clip(T[2, 2] / scale, -1.0, 1.0))))
     yaw = math.degrees(math.atan2(T[1, 0], T[0, 0]))
     reason = None
     if share < cfg.min_inlier_share:
@@ -138,4 +157,7 @@ def register(xyz_a: np.ndarray, xyz_b: np.ndarray, cfg: RegisterConfig = Registe
         reason = f"residual {rmse * 100:.1f} cm exceeds {cfg.max_residual_m * 100:.1f} cm"
     elif tilt > cfg.max_tilt_deg:
         reason = f"the fit tilts B by {tilt:.1f} degrees (at most {cfg.max_tilt_deg:g}): both maps should be Z up"
-    return Registration(T, share, rmse, tilt, yaw, float(np.linalg.norm(T[:3, 3])), start, reason is None, reason)
+    elif abs(scale - 1) > cfg.max_scale_change:
+        reason = f"the fit scales B by {scale:.3f} (at most {cfg.max_scale_change:.0%} off): both maps should be metric"
+    return Registration(T, share, rmse, tilt, yaw, float(np.linalg.norm(T[:3, 3])), scale, start, reason is None,
+                        reason)
