@@ -20,7 +20,8 @@ from backend.store import utcnow
 from backend.workspace import Workspace
 
 VERDICTS = ("true_positive", "false_positive", "wrong_label")
-KINDS = ("polyline", "polygon", "freehand", "measurement")
+#: ``note``: a topic without a drawing (only a view), as BCF files from other tools carry them.
+KINDS = ("polyline", "polygon", "freehand", "measurement", "note")
 STATUSES = ("open", "in progress", "resolved")
 CATEGORIES = ("missing in drawing", "moved object", "blocked route", "false detection", "other")
 
@@ -67,6 +68,11 @@ class Annotation:
     annotation_id: str = field(default_factory=lambda: uuid.uuid4().hex)
     created_at: datetime | None = None
     updated_at: datetime | None = None
+    #: Drawn in a comparison: the other version, and the change object it marks (its number).
+    compare_version: str | None = None
+    change_id: int | None = None
+    #: What a BCF import kept of the topic (its files, original GUID and status); None otherwise.
+    bcf: dict | None = None
 
     def check(self) -> None:
         """Raise MapreviewError naming what is wrong with this annotation."""
@@ -74,7 +80,7 @@ class Annotation:
             raise MapreviewError(f"unknown annotation kind {self.kind!r}; choose one of {', '.join(KINDS)}")
         if self.status not in STATUSES:
             raise MapreviewError(f"unknown annotation status {self.status!r}; choose one of {', '.join(STATUSES)}")
-        least = 3 if self.kind == "polygon" else 2
+        least = {"polygon": 3, "note": 0}.get(self.kind, 2)
         if self.kind == "measurement" and len(self.points) != 2:
             raise MapreviewError(f"a measurement has two points, not {len(self.points)}")
         if len(self.points) < least or any(len(p) != 3 for p in self.points):
@@ -96,28 +102,38 @@ def path_length(points: np.ndarray, closed: bool = False) -> float:
     return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
 
 
-def save_annotation(workspace: Workspace, site: str, version: str, ann: Annotation) -> Annotation:
-    """Insert or update (by ``annotation_id``) an annotation; returns it with its times set."""
+def save_annotation(workspace: Workspace, site: str, version: str, ann: Annotation, *,
+                    keep_times: bool = False) -> Annotation:
+    """Insert or update (by ``annotation_id``) an annotation; returns it with its times set
+    (``keep_times``: the annotation's own creation / modification times, as a BCF import has them)."""
     ann.check()
     store = workspace.store()
     now = utcnow()
+    created = ann.created_at if keep_times and ann.created_at else now
+    updated = ann.updated_at if keep_times and ann.updated_at else (created if keep_times else now)
     with store.transaction() as con:
         vid = store.require_version(con, site, version)
-        old = con.execute("SELECT created_at FROM annotations WHERE annotation_id = ? AND deleted_at IS NULL",
+        old = con.execute("SELECT created_at, version_id FROM annotations WHERE annotation_id = ?",
                           [ann.annotation_id]).fetchone()
+        if old is not None and old[1] != vid:
+            other = con.execute("SELECT s.name, v.name FROM versions v JOIN sites s USING (site_id) "
+                                "WHERE v.version_id = ?", [old[1]]).fetchone()
+            raise MapreviewError(f"annotation {ann.annotation_id} belongs to {other[0]}/{other[1]}, not {site}/{version}")
         values = [ann.kind, json.dumps(ann.points), ann.title.strip(), ann.note, ann.status, ann.category,
-                  ann.author.strip(), json.dumps(ann.camera) if ann.camera else None]
+                  ann.author.strip(), json.dumps(ann.camera) if ann.camera else None, ann.compare_version,
+                  ann.change_id, json.dumps(ann.bcf) if ann.bcf else None]
         if old is None:
             con.execute("INSERT INTO annotations (annotation_id, version_id, kind, points, title, note, status, "
-                        "category, author, camera, created_at, updated_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                        [ann.annotation_id, vid, *values, now, now])
-            ann.created_at = now
+                        "category, author, camera, compare_version, change_id, bcf, created_at, updated_at) "
+                        "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                        [ann.annotation_id, vid, *values, created, updated])
+            ann.created_at = created
         else:
             con.execute("UPDATE annotations SET kind = ?, points = ?, title = ?, note = ?, status = ?, category = ?, "
-                        "author = ?, camera = ?, updated_at = ? WHERE annotation_id = ?",
-                        [*values, now, ann.annotation_id])
-            ann.created_at = old[0]
-    ann.updated_at = now
+                        "author = ?, camera = ?, compare_version = ?, change_id = ?, bcf = ?, updated_at = ?, "
+                        "deleted_at = NULL WHERE annotation_id = ?", [*values, updated, ann.annotation_id])
+            ann.created_at = created if keep_times else old[0]
+    ann.updated_at = updated
     return ann
 
 
@@ -138,12 +154,13 @@ def list_annotations(workspace: Workspace, site: str, version: str, status: str 
     """The version's annotations (oldest first), optionally of one status."""
     with workspace.store().version_reader(site, version) as (con, vid):
         rows = con.execute("SELECT annotation_id, kind, points, title, note, status, category, author, camera, "
-                           "created_at, updated_at FROM annotations WHERE version_id = ? AND deleted_at IS NULL "
-                           "AND (? IS NULL OR status = ?) ORDER BY created_at, annotation_id",
-                           [vid, status, status]).fetchall()
+                           "created_at, updated_at, compare_version, change_id, bcf FROM annotations "
+                           "WHERE version_id = ? AND deleted_at IS NULL AND (? IS NULL OR status = ?) "
+                           "ORDER BY created_at, annotation_id", [vid, status, status]).fetchall()
     return [Annotation(kind=k, points=json.loads(p), title=t, author=a, note=n or "", status=s, category=c,
-                       camera=json.loads(cam) if cam else None, annotation_id=i, created_at=ca, updated_at=ua)
-            for i, k, p, t, n, s, c, a, cam, ca, ua in rows]
+                       camera=json.loads(cam) if cam else None, annotation_id=i, created_at=ca, updated_at=ua,
+                       compare_version=cv, change_id=ci, bcf=json.loads(b) if b else None)
+            for i, k, p, t, n, s, c, a, cam, ca, ua, cv, ci, b in rows]
 
 
 def annotations_revision(workspace: Workspace, site: str, version: str) -> tuple:
