@@ -130,13 +130,15 @@ def run(ctx: StageContext) -> dict:
             with store.reader() as con:
                 views_a = _views(ws, con, site, name_a, vid_a, np.eye(4))
                 views_b = _views(ws, con, site, name_b, vid_b, reg.a_from_b)
-            xyz_a, lab_a = downsample(map_a.xyz, map_a.labels, cfg.changes.voxel_m)
-            xyz_b, lab_b = downsample(map_b.xyz @ reg.a_from_b[:3, :3].T + reg.a_from_b[:3, 3], map_b.labels,
-                                      cfg.changes.voxel_m)
-            sa, a_by_b = surface_states(xyz_a, lab_a, xyz_b, views_b, cfg.changes)
-            sb, b_by_a = surface_states(xyz_b, lab_b, xyz_a, views_a, cfg.changes)
-            _, a_by_a = surface_states(xyz_a, lab_a, xyz_a[:1], views_a, cfg.changes)
-            _, b_by_b = surface_states(xyz_b, lab_b, xyz_b[:1], views_b, cfg.changes)
+            ka = downsample(map_a.xyz, cfg.changes.voxel_m)
+            b_in_a = map_b.xyz @ reg.a_from_b[:3, :3].T + reg.a_from_b[:3, 3]
+            kb = downsample(b_in_a, cfg.changes.voxel_m)
+            a_pts = (map_a.xyz[ka], map_a.labels[ka], map_a.rgb[ka])
+            b_pts = (b_in_a[kb], map_b.labels[kb], map_b.rgb[kb])
+            sa, a_by_b = surface_states(*a_pts, b_pts[0], views_b, cfg.changes)
+            sb, b_by_a = surface_states(*b_pts, a_pts[0], views_a, cfg.changes)
+            _, a_by_a = surface_states(*a_pts, a_pts[0][:1], views_a, cfg.changes)
+            _, b_by_b = surface_states(*b_pts, b_pts[0][:1], views_b, cfg.changes)
             bar.update()
             seconds["visibility"] = time.perf_counter() - t1
             bar.set_description(f"{site}/{name_b} compare: change objects")

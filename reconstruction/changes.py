@@ -20,8 +20,8 @@ A's changed points are *removed* surface, B's are *added* surface.
 **Change objects** (:func:`change_objects`): the changed points between ``min_height_m`` and
 ``max_height_m`` above the floor are clustered (DBSCAN, ``cluster_eps_m``), clusters whose
 footprints lie within ``merge_gap_m`` are united (the parts of one object), and small ones go.
-A removed and an added object of the same label, similar height and footprint area within
-``max_move_m`` pair up as one *moved* object (closest pairs first).
+A removed and an added object of the same label, similar height, footprint area and colour
+within ``max_move_m`` pair up as one *moved* object (closest pairs first).
 """
 
 from __future__ import annotations
@@ -62,6 +62,8 @@ class ChangeConfig:
     #: Pairing a removed and an added object as a move: height ratio and footprint-area ratio.
     min_height_ratio: float = 0.45
     min_area_ratio: float = 0.1
+    #: ... and the distance of their mean colours (RGB, 0..255): a moved object keeps its look.
+    max_color_distance: float = 40.0
 
 
 @dataclass
@@ -81,6 +83,7 @@ class SurfaceStates:
 
     xyz: np.ndarray  #: (N, 3) float32, A's world frame
     labels: np.ndarray  #: (N,) uint8 Label
+    rgb: np.ndarray  #: (N, 3) uint8
     state: np.ndarray  #: (N,) uint8: SAME, CHANGED or UNOBSERVED
     distance_m: np.ndarray  #: (N,) float32 distance to the other map's nearest point
     free_votes: np.ndarray  #: (N,) int16
@@ -116,20 +119,20 @@ def _votes(xyz: np.ndarray, views: Sequence[DepthView], cfg: ChangeConfig) -> tu
     return free, present, looked
 
 
-def downsample(xyz: np.ndarray, labels: np.ndarray, voxel_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """One point per occupied voxel (the first of each), with its label: (M, 3), (M,)."""
+def downsample(xyz: np.ndarray, voxel_m: float) -> np.ndarray:
+    """(M,) indices of one point per occupied voxel (the first of each), in order."""
     keys = np.floor(xyz / voxel_m).astype(np.int64)
     _, first = np.unique(keys, axis=0, return_index=True)
     first.sort()
-    return xyz[first].astype(np.float32), labels[first]
+    return first
 
 
-def surface_states(xyz: np.ndarray, labels: np.ndarray, other_xyz: np.ndarray, other_views: Sequence[DepthView],
-                   cfg: ChangeConfig = ChangeConfig()) -> tuple[SurfaceStates, np.ndarray]:
+def surface_states(xyz: np.ndarray, labels: np.ndarray, rgb: np.ndarray, other_xyz: np.ndarray,
+                   other_views: Sequence[DepthView], cfg: ChangeConfig = ChangeConfig()) -> tuple[SurfaceStates, np.ndarray]:
     """The state of each point of a map against the other version (module doc).
 
     Args:
-        xyz, labels: (N, 3) points and (N,) labels of the map tested, A's frame.
+        xyz, labels, rgb: (N, 3) points, (N,) labels and (N, 3) uint8 colours of the map tested, A's frame.
         other_xyz: (M, 3) the other map's points, A's frame.
         other_views: the other drive's depth maps, posed in A's frame.
     Returns:
@@ -142,7 +145,7 @@ def surface_states(xyz: np.ndarray, labels: np.ndarray, other_xyz: np.ndarray, o
     state[(free + present) == 0] = UNOBSERVED
     changed = (free >= cfg.min_free_votes) & (free >= cfg.free_ratio * present) & (distance > cfg.distance_m)
     state[changed] = CHANGED
-    return SurfaceStates(xyz, labels, state, distance, free, present), looked
+    return SurfaceStates(xyz.astype(np.float32), labels, rgb, state, distance, free, present), looked
 
 
 @dataclass
@@ -164,6 +167,8 @@ class ChangeObject:
     distance_m: float | None = None
     #: (K, 2) footprint outline (convex hull in the floor plane), counter-clockwise.
     outline: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    #: (3,) mean RGB of its points (0..255): a moved object keeps its look.
+    color: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
     @property
     def centre(self) -> np.ndarray:
@@ -207,7 +212,8 @@ def _clusters(states: SurfaceStates, kind: str, own_looked: np.ndarray, other_lo
         fa, fb = (frames_own, frames_other) if kind == "removed" else (frames_other, frames_own)
         out.append(ChangeObject(kind, label, lo.astype(float), hi.astype(float),
                                 float(np.prod(hi[:2] - lo[:2]) * hi[2]), len(members), fa, fb,
-                                outline=_hull(p[:, :2].astype(float))))
+                                outline=_hull(p[:, :2].astype(float)),
+                                color=states.rgb[members].astype(float).mean(axis=0)))
     return out
 
 
@@ -241,7 +247,9 @@ def _pair_moves(removed: list[ChangeObject], added: list[ChangeObject], cfg: Cha
             hr = min(r.size[2], a.size[2]) / max(r.size[2], a.size[2], 1e-6)
             area = [float(np.prod(o.size[:2])) for o in (r, a)]
             ar = min(area) / max(max(area), 1e-9)
-            if d <= cfg.max_move_m and r.label == a.label and hr >= cfg.min_height_ratio and ar >= cfg.min_area_ratio:
+            look = float(np.linalg.norm(r.color - a.color))
+            if (d <= cfg.max_move_m and r.label == a.label and hr >= cfg.min_height_ratio and ar >= cfg.min_area_ratio
+                    and look <= cfg.max_color_distance):
                 pairs.append((d, i, j))
     used_r, used_a, moved = set(), set(), []
     for d, i, j in sorted(pairs):
@@ -252,7 +260,7 @@ def _pair_moves(removed: list[ChangeObject], added: list[ChangeObject], cfg: Cha
         r, a = removed[i], added[j]
         moved.append(ChangeObject("moved", a.label, a.box_min, a.box_max, a.volume_m3, r.points + a.points,
                                   r.frames_a or a.frames_a, a.frames_b or r.frames_b, r.box_min, r.box_max, d,
-                                  a.outline))
+                                  a.outline, a.color))
     rest = [r for i, r in enumerate(removed) if i not in used_r] + [a for j, a in enumerate(added) if j not in used_a]
     return moved + rest
 
