@@ -45,6 +45,12 @@ def test_demo_end_to_end(demo_run, tmp_path):
     assert "stages done: ingest, pose, depth, perceive, fuse" in out.stdout
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert again.returncode == 0 and "rendering" not in again.stderr  # nothing re-rendered or re-run
+    # v2 was registered to v1 and box_1's move found: 2.08 m in the truth (site.json).
+    from backend.compare import load_comparison
+
+    comp = load_comparison(Workspace(ws), "demo", "v1", "v2")
+    assert comp.status == "registered" and comp.registration["inlier_share"] > 0.8
+    assert any(o.kind == "moved" and abs(o.distance_m - 2.08) < 0.3 for o in comp.changes)
 
     assert main(["--workspace", str(ws), "status", "--json", str(tmp_path / "status.json")]) == 0
     status = json.loads((tmp_path / "status.json").read_text())
@@ -52,11 +58,14 @@ def test_demo_end_to_end(demo_run, tmp_path):
     assert site["name"] == "demo" and [v["name"] for v in site["versions"]] == ["v1", "v2"]
     for v in site["versions"]:
         assert {"name", "frames", "registered", "stages_done"} <= set(v)
-        assert v["frames"] == 48 and v["registered"] == 48 and v["stages_done"] == ["ingest", "pose", "depth", "perceive", "fuse"]
+        compared = ["compare"] if v["name"] == "v2" else []  # v2 is compared with v1 by `process`
+        assert v["frames"] == 48 and v["registered"] == 48 and v["stages_done"] == [
+            "ingest", "pose", "depth", "perceive", "fuse", *compared]
     store = Workspace(ws).store()
     with store.reader() as con:
         assert con.execute("SELECT stage, count(*) FROM runs WHERE status = 'done' GROUP BY 1 ORDER BY 1"
-                           ).fetchall() == [("depth", 2), ("fuse", 2), ("ingest", 2), ("perceive", 2), ("pose", 2)]
+                           ).fetchall() == [("compare", 1), ("depth", 2), ("fuse", 2), ("ingest", 2), ("perceive", 2),
+                                            ("pose", 2)]
         # Every frame of both versions perceived, each module stored (issue 4).
         assert con.execute("SELECT module, count(*) FROM detections GROUP BY 1 ORDER BY 1").fetchall() == [
             (m, 96) for m in sorted(("floor", "vp", "gap", "dispersion", "depth", "fused"))]
