@@ -14,7 +14,7 @@ from backend.migrations import LATEST, MIGRATIONS, Migration
 from backend.store import Store, utcnow
 
 TABLES = {"schema_migrations", "sites", "versions", "frames", "runs", "detections", "annotations", "reviews",
-          "reconstructions", "sparse_points", "point_tracks", "depth_maps", "maps"}
+          "reconstructions", "sparse_points", "point_tracks", "depth_maps", "maps", "comparisons", "change_objects"}
 
 
 def _tables(path) -> set[str]:
