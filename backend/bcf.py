@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import base64
 import io
+import re
 import uuid
 import zipfile
 import xml.etree.ElementTree as ET
@@ -29,7 +30,7 @@ import cv2
 import numpy as np
 
 from backend.errors import MapreviewError
-from backend.review import STATUSES, Annotation, list_annotations, save_annotation
+from backend.review import CATEGORIES, STATUSES, Annotation, list_annotations, save_annotation
 from backend.workspace import Workspace
 
 BCF_VERSIONS = ("2.1", "3.0")
@@ -93,18 +94,17 @@ def _visinfo(ann: Annotation, guid: str, version: str) -> bytes:
     if not cam:  # a view from 10 m above the drawing (every viewpoint needs a camera in 3.0)
         centre = np.mean(ann.points, axis=0) if ann.points else np.zeros(3)
         cam = {"position": (centre + [0, 0, 10]).tolist(), "look_at": centre.tolist(), "up": [0, 1, 0]}
-    if cam:
-        pos = np.asarray(cam["position"], float)
-        direction = np.asarray(cam["look_at"], float) - pos
-        direction /= max(np.linalg.norm(direction), 1e-9)
-        pc = _sub(root, "PerspectiveCamera")
-        _xyz(pc, "CameraViewPoint", pos)
-        _xyz(pc, "CameraDirection", direction)
-        _xyz(pc, "CameraUpVector", cam.get("up", (0, 0, 1)))
-        _sub(pc, "FieldOfView", repr(float(cam.get("fov_deg", 60.0))))
-        if version == "3.0":
-            _sub(pc, "AspectRatio", repr(float(cam.get("aspect", 16 / 9))))
-    pts = [p for p in ann.points]
+    pos = np.asarray(cam["position"], float)
+    direction = np.asarray(cam["look_at"], float) - pos
+    direction /= max(np.linalg.norm(direction), 1e-9)
+    pc = _sub(root, "PerspectiveCamera")
+    _xyz(pc, "CameraViewPoint", pos)
+    _xyz(pc, "CameraDirection", direction)
+    _xyz(pc, "CameraUpVector", cam.get("up", (0, 0, 1)))
+    _sub(pc, "FieldOfView", repr(float(cam.get("fov_deg", 60.0))))
+    if version == "3.0":
+        _sub(pc, "AspectRatio", repr(float(cam.get("aspect", 16 / 9))))
+    pts = ann.points
     if len(pts) >= 2:
         lines = _sub(root, "Lines")
         pairs = list(zip(pts[:-1], pts[1:])) + ([(pts[-1], pts[0])] if ann.kind == "polygon" else [])
@@ -251,8 +251,6 @@ def export_bcf(workspace: Workspace, site: str, version: str, out: Path, *, bcf_
             z.writestr("bcf.version", _xml(_version_xml("3.0")))
             ext = ET.Element("Extensions")
             types = _sub(ext, "TopicTypes")
-            from backend.review import CATEGORIES
-
             for c in sorted(set(CATEGORIES) | {a.category for a in anns if a.category} | {"Issue"}):
                 _sub(types, "TopicType", c)
             statuses = _sub(ext, "TopicStatuses")
@@ -290,8 +288,6 @@ def _repair_visinfo(raw: bytes) -> bytes:
     """A kept viewpoint made schema-valid where other tools write what the schema forbids (as
     buildingSMART's own test files do: lower-case hex colours, empty ``Lines``, ``Coloring``, ``Selection``);
     unchanged otherwise."""
-    import re
-
     fixed = re.sub(rb'Color="([0-9a-fA-F]{6,8})"', lambda m: b'Color="' + m.group(1).upper() + b'"', raw)
     root = ET.fromstring(fixed)
     changed = False

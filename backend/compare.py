@@ -24,7 +24,15 @@ from backend.plyio import read_ply
 from backend.stage import Stage, StageContext, config_dict, run_folder
 from backend.workspace import Workspace
 from perception.labels import Label
-from reconstruction.changes import ChangeConfig, ChangeObject, DepthView, change_objects, downsample, surface_states
+from reconstruction.changes import (
+    ChangeConfig,
+    ChangeObject,
+    DepthView,
+    change_objects,
+    downsample,
+    surface_states,
+    votes,
+)
 from reconstruction.register import RegisterConfig, Registration, register
 
 COMPARE_PREFIX = "compare-"
@@ -137,8 +145,8 @@ def run(ctx: StageContext) -> dict:
             b_pts = (b_in_a[kb], map_b.labels[kb], map_b.rgb[kb])
             sa, a_by_b = surface_states(*a_pts, b_pts[0], views_b, cfg.changes)
             sb, b_by_a = surface_states(*b_pts, a_pts[0], views_a, cfg.changes)
-            _, a_by_a = surface_states(*a_pts, a_pts[0][:1], views_a, cfg.changes)
-            _, b_by_b = surface_states(*b_pts, b_pts[0][:1], views_b, cfg.changes)
+            a_by_a = votes(a_pts[0], views_a, cfg.changes)[2]  # which of A's own frames show each point
+            b_by_b = votes(b_pts[0], views_b, cfg.changes)[2]
             bar.update()
             seconds["visibility"] = time.perf_counter() - t1
             bar.set_description(f"{site}/{name_b} compare: change objects")

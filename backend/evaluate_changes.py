@@ -32,6 +32,7 @@ from backend.compare import compare_versions, load_comparison
 from backend.errors import MapreviewError
 from backend.workspace import Workspace
 from data.layout import SeenGrid
+from reconstruction.align import camera_centers
 from reconstruction.pose_metrics import rotation_angle_deg, umeyama
 
 #: Centres of a change object and a true change within this match (metres).
@@ -61,15 +62,10 @@ def _gt_from_map(workspace: Workspace, site: str, version: str, source: Path) ->
     with workspace.store().version_reader(site, version) as (con, vid):
         rows = con.execute("SELECT source_name, cam_from_world FROM frames WHERE version_id = ? AND registered",
                            [vid]).fetchall()
-    est, gt = [], []
-    for name, pose in rows:
-        if name in truth:
-            P = np.asarray(pose, float).reshape(3, 4)
-            est.append(-P[:, :3].T @ P[:, 3])
-            gt.append(truth[name])
-    if len(est) < 3:
+    matched = [(np.asarray(pose, float).reshape(3, 4), truth[name]) for name, pose in rows if name in truth]
+    if len(matched) < 3:
         raise MapreviewError(f"{site}/{version}: fewer than 3 posed frames match {source / 'drive.json'}")
-    return umeyama(np.array(est), np.array(gt))
+    return umeyama(camera_centers(np.array([p for p, _ in matched])), np.array([g for _, g in matched]))
 
 
 def _box_in(box: list[float], s: float, R: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -105,8 +101,7 @@ def eval_changes(workspace: Workspace, site: str = "demo") -> dict:
               "registration_reason": comp.reason}
     with workspace.store().version_reader(site, name_b) as (con, vid):
         poses = con.execute("SELECT cam_from_world FROM frames WHERE version_id = ? AND registered", [vid]).fetchall()
-    centres_b = np.array([-np.asarray(p, float).reshape(3, 4)[:, :3].T @ np.asarray(p, float).reshape(3, 4)[:, 3]
-                          for (p,) in poses])
+    centres_b = camera_centers(np.array([np.asarray(p, float).reshape(3, 4) for (p,) in poses]))
     T = comp.a_from_b
     est = centres_b @ T[:3, :3].T + T[:3, 3]
     true_gt = centres_b @ (sb * Rb).T + tb

@@ -400,23 +400,25 @@ def observe_changes(changes: list[dict], layout: SiteLayout, dir_a: Path, dir_b:
     a_objs = {o.name: o for o in build_site("v1", layout)}
     b_objs = {o.name: o for o in build_site(layout.versions[-1], layout)}
     drive_a, drive_b = DriveDepth.read(dir_a), DriveDepth.read(dir_b)
+
+    def side(mesh: trimesh.Trimesh, own: DriveDepth, other: DriveDepth, seed: int) -> tuple[float, float]:
+        """Share of the object's surface its own drive saw, and share whose place the other saw beyond."""
+        pts, _ = trimesh.sample.sample_surface(mesh, samples, seed=seed)
+        seen, _ = own.looks(pts)
+        _, through = other.looks(pts)
+        return float(seen.mean()), float(through.mean())
+
     out = []
     for k, ch in enumerate(changes):
         ch = dict(ch)
         sides = {}
         if ch["change"] in ("removed", "moved"):
             mesh = a_objs[ch["object"]].mesh
-            pts, _ = trimesh.sample.sample_surface(mesh, samples, seed=k)
-            seen, _ = drive_a.looks(pts)
-            _, through = drive_b.looks(pts)
-            sides["from"] = (float(seen.mean()), float(through.mean()))
+            sides["from"] = side(mesh, drive_a, drive_b, k)
             ch["footprint_from"] = _footprint(mesh)
         if ch["change"] in ("added", "moved"):
             mesh = b_objs[ch["object"]].mesh
-            pts, _ = trimesh.sample.sample_surface(mesh, samples, seed=k)
-            seen, _ = drive_b.looks(pts)
-            _, through = drive_a.looks(pts)
-            sides["to"] = (float(seen.mean()), float(through.mean()))
+            sides["to"] = side(mesh, drive_b, drive_a, k)
             ch["footprint_to"] = _footprint(mesh)
         ok = {s: seen >= min_seen and looked >= min_looked for s, (seen, looked) in sides.items()}
         ch["observed"] = {s: {"seen": round(v[0], 3), "looked_other": round(v[1], 3), "observed": ok[s]}

@@ -90,8 +90,10 @@ class SurfaceStates:
     present_votes: np.ndarray  #: (N,) int16
 
 
-def _votes(xyz: np.ndarray, views: Sequence[DepthView], cfg: ChangeConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Free and present votes per point, and (V, N)-free per-view counts for the best frames."""
+def votes(xyz: np.ndarray, views: Sequence[DepthView], cfg: ChangeConfig = ChangeConfig()
+          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per point of ``xyz`` (N, 3): free and present votes of ``views`` (N,) int16 each, and
+    (V, N) bool: which view looked at it (present or free), for the frames that show it best."""
     free = np.zeros(len(xyz), np.int16)
     present = np.zeros(len(xyz), np.int16)
     looked = np.zeros((len(views), len(xyz)), bool)
@@ -138,7 +140,7 @@ def surface_states(xyz: np.ndarray, labels: np.ndarray, rgb: np.ndarray, other_x
     Returns:
         The states, and (V, N) bool: which of ``other_views`` looked at each point.
     """
-    free, present, looked = _votes(xyz, other_views, cfg)
+    free, present, looked = votes(xyz, other_views, cfg)
     distance = cKDTree(other_xyz).query(xyz, distance_upper_bound=1.0)[0].astype(np.float32) if len(other_xyz) else \
         np.full(len(xyz), np.inf, np.float32)
     state = np.full(len(xyz), SAME, np.uint8)
