@@ -12,11 +12,15 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import duckdb
 import numpy as np
+import pycolmap
+from scipy.spatial import cKDTree
 
 from backend.depth import read_depth_png
 from backend.errors import MapreviewError
@@ -33,7 +37,9 @@ from reconstruction.changes import (
     surface_states,
     votes,
 )
-from reconstruction.register import RegisterConfig, Registration, register
+from reconstruction.localise import Drive, FrameFeatures, LocaliseConfig, localise
+from reconstruction.register import RegisterConfig, Registration, assess, register
+from reconstruction.sfm import camera_matrix
 
 COMPARE_PREFIX = "compare-"
 #: What the registration fits: the surfaces that rarely move.
@@ -46,6 +52,8 @@ class CompareConfig:
 
     reference: str = ""
     register: RegisterConfig = field(default_factory=RegisterConfig)
+    #: Refine the ICP's registration by localising B's frames in A's sparse model (None: don't).
+    localise: LocaliseConfig | None = field(default_factory=LocaliseConfig)
     changes: ChangeConfig = field(default_factory=ChangeConfig)
 
 
@@ -96,6 +104,66 @@ def _views(workspace: Workspace, con: duckdb.DuckDBPyConnection, site: str, vers
     return views
 
 
+@contextmanager
+def _drive(workspace: Workspace, site: str, version: str, vid: int) -> Iterator[Drive | None]:
+    """The version's posed frames and their SIFT features (from its SfM database) for
+    :func:`~reconstruction.localise.localise`; None when the database is gone."""
+    folder = workspace.version_dir(site, version)
+    db_path = folder / "colmap" / "database.db"
+    with workspace.store().reader() as con:
+        rows = con.execute("SELECT idx, image_path, cam_from_world, camera_model, camera_params FROM frames "
+                           "WHERE version_id = ? AND registered ORDER BY idx", [vid]).fetchall()
+        tracks = con.execute("SELECT t.frame_idx, t.u, t.v, p.x, p.y, p.z FROM point_tracks t JOIN sparse_points p "
+                             "USING (version_id, point_id) WHERE t.version_id = ? ORDER BY t.frame_idx",
+                             [vid]).fetchnumpy()
+    if not db_path.exists() or not rows:
+        yield None
+        return
+    poses, names = {}, {}
+    for idx, image, pose, model, params in rows:
+        T = np.eye(4)
+        T[:3] = np.asarray(pose, float).reshape(3, 4)
+        poses[int(idx)], names[int(idx)] = np.linalg.inv(T), Path(image).name
+    K = camera_matrix(rows[0][3], rows[0][4])
+    fi = tracks["frame_idx"]
+    with pycolmap.Database.open(db_path) as db:
+        ids = {im.name: im.image_id for im in db.read_all_images()}
+
+        def features(idx: int) -> FrameFeatures:
+            iid = ids.get(names[idx])
+            if iid is None:
+                return FrameFeatures(np.zeros((0, 2)), np.zeros((0, 128), np.uint8), np.zeros((0, 3)))
+            xy = np.asarray(db.read_keypoints(iid))[:, :2]
+            desc = np.asarray(db.read_descriptors(iid).data)
+            points = np.full((len(xy), 3), np.nan)
+            lo, hi = np.searchsorted(fi, idx), np.searchsorted(fi, idx, side="right")
+            if hi > lo and len(xy):
+                d, k = cKDTree(xy).query(np.c_[tracks["u"][lo:hi], tracks["v"][lo:hi]])
+                ok = d < 0.01  # a track's pixel is its keypoint's, exactly
+                points[k[ok]] = np.c_[tracks["x"][lo:hi], tracks["y"][lo:hi], tracks["z"][lo:hi]][ok]
+            return FrameFeatures(xy, desc, points)
+
+        yield Drive(poses, K, features)
+
+
+def _localised(ctx: StageContext, vid_a: int, vid_b: int, struct: tuple[np.ndarray, np.ndarray],
+               reg: Registration) -> tuple[Registration, dict]:
+    """The ICP's registration ``reg`` refined by localising B's frames in A's model, when that
+    localises enough frames and fits the structure as well (within 5 points of inlier share)."""
+    cfg: CompareConfig = ctx.config
+    ws = ctx.workspace
+    with _drive(ws, ctx.site, cfg.reference, vid_a) as a, _drive(ws, ctx.site, ctx.version, vid_b) as b:
+        loc = localise(a, b, reg.a_from_b, cfg.localise) if a is not None and b is not None else None
+    if loc is None:
+        return reg, {"used": False, "reason": "too few frames localised"}
+    cand = assess(*struct, loc.a_from_b, "features", cfg.register)
+    info = {"frames": loc.frames, "tried": loc.tried, "centre_rms_m": loc.centre_rms_m,
+            "inlier_share": cand.inlier_share, "residual_m": cand.residual_m}
+    if cand.accepted and cand.inlier_share >= reg.inlier_share - 0.05:
+        return cand, {**info, "used": True, "icp": reg.to_dict()}
+    return reg, {**info, "used": False, "reason": cand.reason or "fits the floor and walls worse than the ICP"}
+
+
 def is_done(ctx: StageContext) -> bool:
     store = ctx.store
     with store.reader() as con:
@@ -126,8 +194,11 @@ def run(ctx: StageContext) -> dict:
     bar = ctx.progress(3, f"compare with {name_a}", unit="step")
     try:
         bar.set_description(f"{site}/{name_b} compare: registering to {name_a}")
-        reg = register(map_a.xyz[np.isin(map_a.labels, STRUCTURE)], map_b.xyz[np.isin(map_b.labels, STRUCTURE)],
-                       cfg.register)
+        struct = (map_a.xyz[np.isin(map_a.labels, STRUCTURE)], map_b.xyz[np.isin(map_b.labels, STRUCTURE)])
+        reg = register(*struct, cfg.register)
+        features = {"used": False, "reason": "not tried"}
+        if reg.accepted and cfg.localise is not None:
+            reg, features = _localised(ctx, vid_a, vid_b, struct, reg)
         bar.update()
         seconds = {"register": time.perf_counter() - t0}
         objects: list[ChangeObject] = []
@@ -161,7 +232,7 @@ def run(ctx: StageContext) -> dict:
     seconds["total"] = time.perf_counter() - t0
     kinds = {k: sum(o.kind == k for o in objects) for k in ("added", "removed", "moved")}
     summary = {"reference": name_a, "status": "registered" if reg.accepted else "refused", "reason": reg.reason,
-               "registration": reg.to_dict(), "changes": kinds, "seconds": seconds}
+               "registration": reg.to_dict(), "features": features, "changes": kinds, "seconds": seconds}
     if states is not None:
         summary["unobserved_share"] = {s: float((st.state == 2).mean()) for s, st in zip("ab", states)}
     if not reg.accepted:

@@ -23,7 +23,8 @@ VERDICTS = ("true_positive", "false_positive", "wrong_label")
 #: ``note``: a topic without a drawing (only a view), as BCF files from other tools carry them.
 KINDS = ("polyline", "polygon", "freehand", "measurement", "note")
 STATUSES = ("open", "in progress", "resolved")
-CATEGORIES = ("missing in drawing", "moved object", "blocked route", "false detection", "other")
+CATEGORIES = ("missing in drawing", "new object", "removed object", "moved object", "blocked route", "false detection",
+              "other")
 
 
 def add_review(workspace: Workspace, site: str, version: str, frame_idx: int, verdict: str, author: str,

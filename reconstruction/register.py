@@ -61,7 +61,7 @@ class Registration:
     yaw_deg: float
     translation_m: float
     scale: float  #: s: A's metres per B's
-    start: str  #: "identity" or "fpfh": where the winning refinement started
+    start: str  #: "identity" or "fpfh": where the winning ICP started; "features": localised (reconstruction.localise)
     accepted: bool
     reason: str | None  #: why it was refused (None when accepted)
 
@@ -146,6 +146,19 @@ def register(xyz_a: np.ndarray, xyz_b: np.ndarray, cfg: RegisterConfig = Registe
     if cfg.estimate_scale:
         T = _scale(b, a, T, cfg)
         share, rmse = _score(b, a, T, cfg)
+    return _decide(T, share, rmse, start, cfg)
+
+
+def assess(xyz_a: np.ndarray, xyz_b: np.ndarray, a_from_b: np.ndarray, start: str,
+           cfg: RegisterConfig = RegisterConfig()) -> Registration:
+    """Score a registration found otherwise (e.g. :mod:`reconstruction.localise`) on the
+    structure points, as :func:`register` scores its own, and accept or refuse it alike."""
+    a, b = _cloud(xyz_a, cfg.voxel_m), _cloud(xyz_b, cfg.voxel_m)
+    share, rmse = _score(b, a, a_from_b, cfg)
+    return _decide(np.asarray(a_from_b, float), share, rmse, start, cfg)
+
+
+def _decide(T: np.ndarray, share: float, rmse: float, start: str, cfg: RegisterConfig) -> Registration:
     scale = float(np.cbrt(np.linalg.det(T[:3, :3])))
     tilt = math.degrees(math.acos(float(np.clip(T[2, 2] / scale, -1.0, 1.0))))
     yaw = math.degrees(math.atan2(T[1, 0], T[0, 0]))

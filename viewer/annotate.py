@@ -51,6 +51,8 @@ class AnnotatePanel:
         gui = session.client.gui
         self.points: list[np.ndarray] = []
         self.editing: Annotation | None = None
+        #: A drawing pre-filled from a comparison: (site, version A, version B, change number).
+        self.link: tuple[str, str, str, int] | None = None
         self.annotations: list[Annotation] = []
         self._drawn: list = []
         self._preview: list = []
@@ -97,6 +99,18 @@ class AnnotatePanel:
 
     def _clear(self) -> None:
         self.points = []
+        self.link = None
+        self._draw_preview()
+
+    def prefill(self, kind: str, points: list[np.ndarray], *, title: str, category: str, note: str = "",
+                link: tuple[str, str, str, int] | None = None) -> None:
+        """Start a drawing of ``kind`` with ``points`` ((3,) each, world frame, metres) and the
+        text fields filled in; ``link`` ties it to a comparison's change (site, A, B, number)."""
+        self.editing = None
+        self.tool.value = kind  # clears the points
+        self.points = [np.asarray(p, float) for p in points]
+        self.title.value, self.note.value, self.category.value = title, note, category
+        self.link = link
         self._draw_preview()
 
     def shape(self) -> np.ndarray:
@@ -128,6 +142,8 @@ class AnnotatePanel:
             text += f", **{length:.2f} m**" + (" (distance)" if self.tool.value == "measurement" else " long")
         if self.editing is not None:
             text += f"  \nreshaping “{self.editing.title}”"
+        if self.link is not None:
+            text += f"  \nfor change #{self.link[3]} of {self.link[2]} against {self.link[1]}"
         self.progress.content = text
 
     # -- saving ------------------------------------------------------------------------------------
@@ -145,6 +161,8 @@ class AnnotatePanel:
         ann = self.editing or Annotation(kind=kind, points=[], title="", author="", camera=s.camera_state())
         ann.kind, ann.points, ann.title, ann.author = kind, np.round(p, 4).tolist(), title, s.author.value
         ann.note, ann.status, ann.category = self.note.value, self.status.value, self.category.value
+        if self.link is not None and self.link[:2] == (lm.view.site, lm.view.version):
+            ann.compare_version, ann.change_id = self.link[2], self.link[3]
         try:
             save_annotation(s.viewer.workspace, lm.view.site, lm.view.version, ann)
         except MapreviewError as exc:
@@ -152,6 +170,7 @@ class AnnotatePanel:
             return None
         self.editing = None
         self.points = []
+        self.link = None
         self.tool.value = "off"
         self.title.value = ""
         self.note.value = ""

@@ -162,6 +162,9 @@ class Viewer:
         self._lock = threading.Lock()
         self.sessions: dict[int, Session] = {}
         self._revisions: dict[tuple[str, str], tuple] = {}
+        #: Comparisons opened by some browser (:func:`viewer.compare.open_comparison`'s cache).
+        self.comparisons: dict[tuple, object] = {}
+        self.comparison_lock = threading.Lock()
         first = self.load(*self.initial)  # read before the first browser comes, not while it waits
         if first.view.mesh is not None and len(first.view.mesh.xyz):  # what a browser gets first
             first.cloud(frozenset(MAP_LABELS), self.cut_height, point_budget)

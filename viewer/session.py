@@ -23,6 +23,7 @@ from backend.export import export_map
 from perception.labels import Label
 from reconstruction.fusion import MAP_LABELS
 from viewer.annotate import AnnotatePanel
+from viewer.compare import ComparePanel
 from viewer.inspector import Inspector
 from viewer.layers import (
     COLOR_MODES,
@@ -95,8 +96,12 @@ class Session:
                 glb = gui.add_button("Download GLB", icon=viser.Icon.DOWNLOAD)
                 ply = gui.add_button("Download PLY", icon=viser.Icon.DOWNLOAD)
                 gui.add_markdown("The current version, with the labels shown.")
+                bcf = gui.add_button("Download BCF", icon=viser.Icon.DOWNLOAD)
+                gui.add_markdown("The current version's annotations, as BCF 2.1 topics.")
         with tabs.add_tab("Annotate", viser.Icon.PENCIL):
             self.annotate = AnnotatePanel(self)
+        with tabs.add_tab("Compare", viser.Icon.GIT_COMPARE):
+            self.compare = ComparePanel(self)
         self.inspector = Inspector(self)
 
         self.site.on_update(lambda _: self._site_changed())
@@ -106,10 +111,11 @@ class Session:
         self.color.on_update(lambda _: self._draw_map())
         for box in self.labels_on.values():
             box.on_update(lambda _: self._draw_map())
-        self.budget.on_update(lambda _: self._draw_map())
-        self.cut.on_update(lambda _: self._draw_map())
+        for h in (self.budget, self.cut):  # the comparison's points follow the map's cut and budget
+            h.on_update(lambda _: (self._draw_map(), self.compare.draw_points()))
         glb.on_click(lambda _: self.download("glb"))
         ply.on_click(lambda _: self.download("ply"))
+        bcf.on_click(lambda _: self.download_bcf())
         client.scene.on_click()(self._on_scene_click)
         self.open_version()
 
@@ -117,6 +123,14 @@ class Session:
     def _site_changed(self) -> None:
         self.version.options = self.viewer.versions().get(self.site.value, ["(none)"])
         self.open_version()
+        self.compare.site_changed()
+
+    def show_version(self, site: str, version: str) -> None:
+        """Switch this browser to site/version (as the dropdowns would), when not shown already."""
+        if self.site.value != site:
+            self.site.value = site  # opens that site's newest version
+        if self.version.value != version:
+            self.version.value = version
 
     def open_version(self) -> None:
         """Load the chosen site/version and draw every layer (keeps the camera when reloading)."""
@@ -351,6 +365,27 @@ class Session:
                         z.write(f, f.name)
                 name, content = out.with_suffix(".ply.zip").name, buf.getvalue()
         self.client.send_file_download(name, content, save_immediately=True)
+
+    def download_bcf(self, version: str | None = None, annotations: list | None = None,
+                     name: str | None = None) -> None:
+        """Send a BCF 2.1 file of a version's annotations (default: the current version, all of
+        them) to this browser."""
+        from backend.bcf import export_bcf
+
+        lm = self.loaded
+        if lm is None:
+            return
+        site, version = lm.view.site, version or lm.view.version
+        root = self.viewer.workspace.root / "exports" / "viewer"
+        root.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=root) as tmp:
+            out = Path(tmp) / (name or f"{site}-{version}.bcf")
+            try:
+                export_bcf(self.viewer.workspace, site, version, out, annotations=annotations)
+            except MapreviewError as exc:
+                self.notify("BCF export failed", str(exc), error=True)
+                return
+            self.client.send_file_download(out.name, out.read_bytes(), save_immediately=True)
 
     def notify(self, title: str, body: str, error: bool = False) -> None:
         self.client.add_notification(title, body, auto_close_seconds=None if error else 4.0,
