@@ -24,18 +24,18 @@ from scipy.spatial import cKDTree
 
 from backend.depth import read_depth_png
 from backend.errors import MapreviewError
-from backend.plyio import read_ply
+from backend.plyio import PlyMap, read_ply
 from backend.stage import Stage, StageContext, config_dict, run_folder
 from backend.workspace import Workspace
 from perception.labels import Label
 from reconstruction.changes import (
+    Analysis,
     ChangeConfig,
     ChangeObject,
     DepthView,
+    analyse,
     change_objects,
     downsample,
-    surface_states,
-    votes,
 )
 from reconstruction.localise import Drive, FrameFeatures, LocaliseConfig, localise
 from reconstruction.register import RegisterConfig, Registration, assess, register
@@ -164,6 +164,31 @@ def _localised(ctx: StageContext, vid_a: int, vid_b: int, struct: tuple[np.ndarr
     return reg, {**info, "used": False, "reason": cand.reason or "fits the floor and walls worse than the ICP"}
 
 
+def _analysis(map_a: PlyMap, map_b: PlyMap, views_a: list[DepthView], views_b: list[DepthView], a_from_b: np.ndarray,
+              cfg: ChangeConfig) -> Analysis:
+    """Both maps voxel-downsampled (B mapped into A's frame first) and analysed against the
+    other drive's views."""
+    ka = downsample(map_a.xyz, cfg.voxel_m)
+    b_in_a = map_b.xyz @ a_from_b[:3, :3].T + a_from_b[:3, 3]
+    kb = downsample(b_in_a, cfg.voxel_m)
+    return analyse((map_a.xyz[ka], map_a.labels[ka], map_a.rgb[ka]), (b_in_a[kb], map_b.labels[kb], map_b.rgb[kb]),
+                   views_a, views_b, cfg)
+
+
+def load_analysis(workspace: Workspace, site: str, version_a: str, version_b: str, a_from_b: np.ndarray,
+                  cfg: ChangeConfig = ChangeConfig()) -> Analysis:
+    """The per-point analysis of site/B against site/A under a registration ``a_from_b`` (4, 4),
+    as the compare stage makes it (for measuring change-object settings without re-running it)."""
+    store = workspace.store()
+    with store.reader() as con:
+        vid_a, _, mesh_a = _map_row(con, store, site, version_a)
+        vid_b, _, mesh_b = _map_row(con, store, site, version_b)
+        views_a = _views(workspace, con, site, version_a, vid_a, np.eye(4))
+        views_b = _views(workspace, con, site, version_b, vid_b, a_from_b)
+    return _analysis(read_ply(workspace.version_dir(site, version_a) / mesh_a),
+                     read_ply(workspace.version_dir(site, version_b) / mesh_b), views_a, views_b, a_from_b, cfg)
+
+
 def is_done(ctx: StageContext) -> bool:
     store = ctx.store
     with store.reader() as con:
@@ -209,23 +234,14 @@ def run(ctx: StageContext) -> dict:
             with store.reader() as con:
                 views_a = _views(ws, con, site, name_a, vid_a, np.eye(4))
                 views_b = _views(ws, con, site, name_b, vid_b, reg.a_from_b)
-            ka = downsample(map_a.xyz, cfg.changes.voxel_m)
-            b_in_a = map_b.xyz @ reg.a_from_b[:3, :3].T + reg.a_from_b[:3, 3]
-            kb = downsample(b_in_a, cfg.changes.voxel_m)
-            a_pts = (map_a.xyz[ka], map_a.labels[ka], map_a.rgb[ka])
-            b_pts = (b_in_a[kb], map_b.labels[kb], map_b.rgb[kb])
-            sa, a_by_b = surface_states(*a_pts, b_pts[0], views_b, cfg.changes)
-            sb, b_by_a = surface_states(*b_pts, a_pts[0], views_a, cfg.changes)
-            a_by_a = votes(a_pts[0], views_a, cfg.changes)[2]  # which of A's own frames show each point
-            b_by_b = votes(b_pts[0], views_b, cfg.changes)[2]
+            analysis = _analysis(map_a, map_b, views_a, views_b, reg.a_from_b, cfg.changes)
             bar.update()
             seconds["visibility"] = time.perf_counter() - t1
             bar.set_description(f"{site}/{name_b} compare: change objects")
             t2 = time.perf_counter()
-            objects = change_objects(sa, sb, a_by_a, a_by_b, b_by_b, b_by_a, [v.idx for v in views_a],
-                                     [v.idx for v in views_b], cfg.changes)
+            objects = change_objects(analysis, cfg.changes)
             seconds["objects"] = time.perf_counter() - t2
-            states = (sa, sb)
+            states = (analysis.a, analysis.b)
         bar.update()
     finally:
         bar.close()
@@ -294,6 +310,8 @@ def compare_versions(workspace: Workspace, site: str, version_a: str, version_b:
         raise MapreviewError(f"{site}/{version_b}: a version cannot be compared with itself; name two versions")
     store = workspace.store()
     with store.reader() as con:
+        for v in (version_a, version_b):  # both exist, then both are fused
+            store.require_version(con, site, v)
         for v in (version_a, version_b):
             _map_row(con, store, site, v)
     cfg = replace(config or CompareConfig(), reference=version_a)

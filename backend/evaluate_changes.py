@@ -24,6 +24,7 @@ matches no countable true change is *false*; one that stands where the other dri
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +34,7 @@ from backend.errors import MapreviewError
 from backend.workspace import Workspace
 from data.layout import SeenGrid
 from reconstruction.align import camera_centers
+from reconstruction.changes import ChangeObject
 from reconstruction.pose_metrics import rotation_angle_deg, umeyama
 
 #: Centres of a change object and a true change within this match (metres).
@@ -82,8 +84,70 @@ def _match(a: np.ndarray, b: np.ndarray) -> bool:
     return bool((overlap > 0).all() or centres <= CENTRE_MATCH_M)
 
 
-def eval_changes(workspace: Workspace, site: str = "demo") -> dict:
-    """Compare the site's first and last versions (if not done) and score the change objects."""
+@dataclass
+class ChangeTruth:
+    """A synthetic site's true changes in A's map frame, and what each drive saw."""
+
+    site: str
+    version_a: str
+    version_b: str
+    changes: list[dict]  #: site.json's changes
+    places: list[dict[str, np.ndarray]]  #: per change: "from" / "to" -> (x0, y0, x1, y1) in A's map frame
+    gt_from_a: tuple[float, np.ndarray, np.ndarray]  #: x_truth = s R x_A + t
+    a_from_gt: tuple[float, np.ndarray, np.ndarray]
+    gt_from_b: tuple[float, np.ndarray, np.ndarray]
+    grids: dict[str, SeenGrid]  #: version -> the floor cells its drive saw (truth frame)
+    driven_m: float  #: the mean path length of the two drives
+
+    def score(self, objects: list[ChangeObject]) -> dict:
+        """Match change objects to the true changes (module doc): counts and a table per change."""
+        reported = [_object_places(o) for o in objects]
+        per_change = []
+        matched: set[int] = set()
+        for ch, places in zip(self.changes, self.places):
+            hits = [k for k, op in enumerate(reported) if any(s in op and _match(op[s], p) for s, p in places.items())]
+            counts = ch.get("expected", ch["change"]) != "unobserved"
+            kinds = [objects[k].kind for k in hits]
+            correct = any(k in (ch["change"], ch.get("expected")) for k in kinds)
+            if counts:
+                matched.update(hits)
+            per_change.append({"object": ch["object"], "change": ch["change"],
+                               "expected": ch.get("expected", ch["change"]), "counted": counts,
+                               "found": bool(hits) and counts, "correct": correct and counts, "reported_as": kinds,
+                               "distance_m": ch.get("distance_m")})
+        unobserved_true = [k for k, ch in enumerate(self.changes) if ch.get("expected") == "unobserved"]
+        false, unobserved_reported = [], []
+        for k, (o, op) in enumerate(zip(objects, reported)):
+            other = self.version_b if o.kind in ("removed", "moved") else self.version_a
+            where = op.get("from") if o.kind in ("removed", "moved") else op["to"]
+            unseen = other in self.grids and \
+                self.grids[other].share_seen(_box_in(list(where), *self.gt_from_a)) < UNSEEN_SHARE
+            on_unobserved = any(any(s in op and _match(op[s], p) for s, p in self.places[i].items())
+                                for i in unobserved_true)
+            if unseen or on_unobserved:
+                unobserved_reported.append(k + 1)
+            if k not in matched:
+                false.append(k + 1)
+        counted = [p for p in per_change if p["counted"]]
+        return {
+            "changes_true": len(counted), "changes_all": len(per_change),
+            "changes_found": sum(p["found"] for p in counted), "changes_correct": sum(p["correct"] for p in counted),
+            "false_changes": len(false), "false_objects": false,
+            "false_per_10m": len(false) / self.driven_m * 10 if self.driven_m > 0 else None,
+            "driven_m": self.driven_m, "unobserved_reported": len(unobserved_reported),
+            "unobserved_objects": unobserved_reported, "change_objects": len(objects), "per_change": per_change,
+        }
+
+
+def _object_places(o: ChangeObject) -> dict[str, np.ndarray]:
+    box = np.r_[o.box_min[:2], o.box_max[:2]]
+    if o.kind == "moved":
+        return {"from": np.r_[o.from_min[:2], o.from_max[:2]], "to": box}
+    return {"from" if o.kind == "removed" else "to": box}
+
+
+def change_truth(workspace: Workspace, site: str = "demo") -> ChangeTruth:
+    """The truth of the site's first and last versions (raises when the site has none)."""
     versions = _site_versions(workspace, site)
     (name_a, src_a), (name_b, src_b) = versions[0], versions[-1]
     site_json = src_a.parent / "site.json"
@@ -91,12 +155,31 @@ def eval_changes(workspace: Workspace, site: str = "demo") -> dict:
         raise MapreviewError(f"{site_json}: missing; eval changes needs a synthetic site with ground truth "
                              f"(`mapreview demo`, or `demo --layout random --seed S`)")
     truth = json.loads(site_json.read_text())
-    compare_versions(workspace, site, name_a, name_b)
-    comp = load_comparison(workspace, site, name_a, name_b)
     sa, Ra, ta = _gt_from_map(workspace, site, name_a, src_a)
-    sb, Rb, tb = _gt_from_map(workspace, site, name_b, src_b)
     # A's map from the truth: x_a = (R_a^T (x - t_a)) / s_a.
     a_from_gt = (1.0 / sa, Ra.T, -Ra.T @ ta / sa)
+    places = []
+    for ch in truth["changes"]:
+        p = {}
+        if "footprint_from" in ch:
+            p["from"] = _box_in(ch["footprint_from"], *a_from_gt)
+        if "footprint_to" in ch:
+            p["to"] = _box_in(ch["footprint_to"], *a_from_gt)
+        places.append(p)
+    grids = {v: SeenGrid.load(src / "seen-grid.npz") for v, src in ((name_a, src_a), (name_b, src_b))
+             if (src / "seen-grid.npz").exists()}
+    path = truth.get("path_length_m") or {}
+    driven = float(np.mean([path.get(v, 0.0) for v in (name_a, name_b)])) if path else float("nan")
+    return ChangeTruth(site, name_a, name_b, truth["changes"], places, (sa, Ra, ta), a_from_gt,
+                       _gt_from_map(workspace, site, name_b, src_b), grids, driven)
+
+
+def eval_changes(workspace: Workspace, site: str = "demo") -> dict:
+    """Compare the site's first and last versions (if not done) and score the change objects."""
+    truth = change_truth(workspace, site)
+    name_a, name_b = truth.version_a, truth.version_b
+    compare_versions(workspace, site, name_a, name_b)
+    comp = load_comparison(workspace, site, name_a, name_b)
     result = {"site": site, "version_a": name_a, "version_b": name_b, "registered": comp.status == "registered",
               "registration_reason": comp.reason}
     with workspace.store().version_reader(site, name_b) as (con, vid):
@@ -104,67 +187,15 @@ def eval_changes(workspace: Workspace, site: str = "demo") -> dict:
     centres_b = camera_centers(np.array([np.asarray(p, float).reshape(3, 4) for (p,) in poses]))
     T = comp.a_from_b
     est = centres_b @ T[:3, :3].T + T[:3, 3]
-    true_gt = centres_b @ (sb * Rb).T + tb
-    true_a = true_gt @ (a_from_gt[0] * a_from_gt[1]).T + a_from_gt[2]
+    sb, Rb, tb = truth.gt_from_b
+    s_a, R_a, t_a = truth.a_from_gt
+    true_a = (centres_b @ (sb * Rb).T + tb) @ (s_a * R_a).T + t_a
     result["registration_error_m"] = float(np.sqrt(((est - true_a) ** 2).sum(axis=1).mean()))
-    R_true = Ra.T @ Rb  # rotation of a_from_gt o gt_from_b
+    R_true = R_a @ Rb  # rotation of a_from_gt o gt_from_b
     R_est = T[:3, :3] / np.cbrt(np.linalg.det(T[:3, :3]))
     result["registration_error_deg"] = float(rotation_angle_deg((R_est @ R_true.T)[None])[0])
-    grids = {v: SeenGrid.load(src / "seen-grid.npz") for v, src in ((name_a, src_a), (name_b, src_b))
-             if (src / "seen-grid.npz").exists()}
-
-    places_true = []
-    for ch in truth["changes"]:
-        places = {}
-        if "footprint_from" in ch:
-            places["from"] = _box_in(ch["footprint_from"], *a_from_gt)
-        if "footprint_to" in ch:
-            places["to"] = _box_in(ch["footprint_to"], *a_from_gt)
-        places_true.append(places)
-
-    def object_places(o) -> dict[str, np.ndarray]:
-        box = np.r_[o.box_min[:2], o.box_max[:2]]
-        if o.kind == "moved":
-            return {"from": np.r_[o.from_min[:2], o.from_max[:2]], "to": box}
-        return {"from" if o.kind == "removed" else "to": box}
-
-    reported = [object_places(o) for o in comp.changes]
-    per_change = []
-    matched_objects: set[int] = set()
-    for ch, places in zip(truth["changes"], places_true):
-        hits = [k for k, op in enumerate(reported) if any(s in op and _match(op[s], p) for s, p in places.items())]
-        counts = ch.get("expected", ch["change"]) != "unobserved"
-        kinds = [comp.changes[k].kind for k in hits]
-        correct = any(k in (ch["change"], ch.get("expected")) for k in kinds)
-        if counts:
-            matched_objects.update(hits)
-        per_change.append({"object": ch["object"], "change": ch["change"], "expected": ch.get("expected", ch["change"]),
-                           "counted": counts, "found": bool(hits) and counts, "correct": correct and counts,
-                           "reported_as": kinds, "distance_m": ch.get("distance_m")})
-    unobserved_true = [k for k, (ch, places) in enumerate(zip(truth["changes"], places_true))
-                       if ch.get("expected") == "unobserved"]
-    false, unobserved_reported = [], []
-    for k, (o, op) in enumerate(zip(comp.changes, reported)):
-        other = name_b if o.kind in ("removed", "moved") else name_a
-        where = op.get("from") if o.kind in ("removed", "moved") else op["to"]
-        unseen = other in grids and grids[other].share_seen(_box_in(list(where), sa, Ra, ta)) < UNSEEN_SHARE
-        on_unobserved = any(any(s in op and _match(op[s], p) for s, p in places_true[i].items()) for i in unobserved_true)
-        if unseen or on_unobserved:
-            unobserved_reported.append(k + 1)
-        if k not in matched_objects:
-            false.append(k + 1)
-    path = truth.get("path_length_m") or {}
-    driven = float(np.mean([path.get(v, 0.0) for v in (name_a, name_b)])) if path else float("nan")
-    counted = [p for p in per_change if p["counted"]]
-    result.update({
-        "changes_true": len(counted), "changes_all": len(per_change),
-        "changes_found": sum(p["found"] for p in counted), "changes_correct": sum(p["correct"] for p in counted),
-        "false_changes": len(false), "false_objects": false,
-        "false_per_10m": len(false) / driven * 10 if driven > 0 else None, "driven_m": driven,
-        "unobserved_reported": len(unobserved_reported), "unobserved_objects": unobserved_reported,
-        "change_objects": len(comp.changes), "compare_seconds": comp.summary.get("seconds", {}).get("total"),
-        "per_change": per_change,
-    })
+    result.update(truth.score(comp.changes))
+    result["compare_seconds"] = comp.summary.get("seconds", {}).get("total")
     return result
 
 

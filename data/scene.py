@@ -158,12 +158,13 @@ _OBSTACLES: dict[str, dict[str, ObstacleSpec]] = {
         "bin_2": ("solid", "plastic", ("bin", 0.25, 0.7), Placement(4.6, 9.6)),
     },
 }
-# The remodel: box_1 moved, bin_1 removed, chair_1 moved, box_3 and chair_2 added.
+# The remodel: box_1 moved, bin_2 removed, chair_1 moved, box_3 and chair_2 added. Every change
+# stands where both drives look (bin_1, right beside the start, is never in view: it stays).
 _OBSTACLES["v2"] = {
-    **{k: v for k, v in _OBSTACLES["v1"].items() if k not in ("bin_1",)},
+    **{k: v for k, v in _OBSTACLES["v1"].items() if k not in ("bin_2",)},
     "box_1": ("solid", "cardboard", ("box", (0.5, 0.5, 0.6)), Placement(4.3, -0.72, -0.2)),
-    "chair_1": ("sparse", "metal", ("chair",), Placement(7.45, -1.9, np.pi / 2)),
-    "box_3": ("solid", "cardboard", ("box", (0.4, 0.4, 0.5)), Placement(6.42, 2.4, 0.0)),
+    "chair_1": ("sparse", "metal", ("chair",), Placement(7.6, 1.6, np.pi / 2)),
+    "box_3": ("solid", "cardboard", ("box", (0.4, 0.4, 0.5)), Placement(6.55, 3.2, 0.0)),
     "chair_2": ("sparse", "metal", ("chair",), Placement(7.9 - 0.3, 7.2, np.pi)),
 }
 

@@ -54,7 +54,7 @@ class ChangeConfig:
     cluster_eps_m: float = 0.1
     #: Clusters whose footprints are this close are one object (its parts).
     merge_gap_m: float = 0.4
-    min_cluster_points: int = 60
+    min_cluster_points: int = 100
     min_extent_m: float = 0.15  #: the largest side of a change object's box
     #: An object stands on the floor: its lowest changed point is at most this high.
     max_base_m: float = 0.3
@@ -267,18 +267,38 @@ def _pair_moves(removed: list[ChangeObject], added: list[ChangeObject], cfg: Cha
     return moved + rest
 
 
-def change_objects(a: SurfaceStates, b: SurfaceStates, a_looked_by_a: np.ndarray, a_looked_by_b: np.ndarray,
-                   b_looked_by_b: np.ndarray, b_looked_by_a: np.ndarray, frames_a: Sequence[int],
-                   frames_b: Sequence[int], cfg: ChangeConfig = ChangeConfig()) -> list[ChangeObject]:
-    """Cluster A's changed points into removed objects and B's into added ones; pair moves.
+@dataclass
+class Analysis:
+    """Both maps' points against the other drive, and which frames looked at them.
 
-    Args:
-        a, b: the states of A's points (against B) and of B's (against A).
-        a_looked_by_a: (len(frames_a), N_a) which of A's own frames saw each of A's points; the
-            other three likewise. They choose the frames that show each object best.
-        frames_a, frames_b: the frame indices of the views, in order.
-    """
-    removed = _clusters(a, "removed", a_looked_by_a, a_looked_by_b, frames_a, frames_b, cfg)
-    added = _clusters(b, "added", b_looked_by_b, b_looked_by_a, frames_b, frames_a, cfg)
+    ``a_looked_by_a`` is (len(frames_a), N_a) bool: which of A's own frames saw each of A's
+    points; the other three likewise. They choose the frames that show each object best."""
+
+    a: SurfaceStates  #: A's points against B
+    b: SurfaceStates  #: B's points against A
+    a_looked_by_a: np.ndarray
+    a_looked_by_b: np.ndarray
+    b_looked_by_b: np.ndarray
+    b_looked_by_a: np.ndarray
+    frames_a: list[int]  #: the frame indices of A's views, in order
+    frames_b: list[int]
+
+
+def analyse(a_points: tuple[np.ndarray, np.ndarray, np.ndarray], b_points: tuple[np.ndarray, np.ndarray, np.ndarray],
+            views_a: Sequence[DepthView], views_b: Sequence[DepthView], cfg: ChangeConfig = ChangeConfig()) -> Analysis:
+    """The states of both maps' points (each (xyz (N, 3), labels (N,), rgb (N, 3)) in A's
+    frame, e.g. voxel-downsampled by :func:`downsample`) against the other drive's views."""
+    sa, a_by_b = surface_states(*a_points, b_points[0], views_b, cfg)
+    sb, b_by_a = surface_states(*b_points, a_points[0], views_a, cfg)
+    a_by_a = votes(a_points[0], views_a, cfg)[2]
+    b_by_b = votes(b_points[0], views_b, cfg)[2]
+    return Analysis(sa, sb, a_by_a, a_by_b, b_by_b, b_by_a, [v.idx for v in views_a], [v.idx for v in views_b])
+
+
+def change_objects(an: Analysis, cfg: ChangeConfig = ChangeConfig()) -> list[ChangeObject]:
+    """Cluster A's changed points into removed objects and B's into added ones; pair moves.
+    Largest first."""
+    removed = _clusters(an.a, "removed", an.a_looked_by_a, an.a_looked_by_b, an.frames_a, an.frames_b, cfg)
+    added = _clusters(an.b, "added", an.b_looked_by_b, an.b_looked_by_a, an.frames_b, an.frames_a, cfg)
     objs = _pair_moves(removed, added, cfg)
     return sorted(objs, key=lambda o: -o.volume_m3)

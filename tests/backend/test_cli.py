@@ -23,3 +23,26 @@ def test_process_skips_what_is_done_and_records_config(tmp_path, capsys, small_d
 def test_process_of_an_unknown_version_names_what_exists(tmp_path, capsys):
     assert main(["--workspace", str(tmp_path / "ws"), "process", "lobby", "v9"]) == 2
     assert "no version lobby/v9" in capsys.readouterr().err
+
+
+def test_compare_refuses_bad_pairs_with_one_error_line_and_stores_nothing(tmp_path, capsys, small_drive):
+    from backend.workspace import Workspace
+
+    ws = tmp_path / "ws"
+    for site, version in (("demo", "v1"), ("demo", "v2"), ("lobby", "v3")):
+        assert main(["--workspace", str(ws), "ingest", site, version, str(small_drive / "v1"), "--fps", "0"]) == 0
+    capsys.readouterr()
+    cases = {
+        ("demo", "v1", "v1"): "error: demo/v1: a version cannot be compared with itself",
+        ("demo", "v1", "v2"): "error: demo/v1 has no fused map yet; run `mapreview process demo v1` first",
+        ("demo", "v1", "v3"): "error: no version demo/v3",  # v3 is a version of another site
+    }
+    for (site, a, b), said in cases.items():
+        assert main(["--workspace", str(ws), "compare", site, a, b]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(said) and len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    store = Workspace(ws).store()
+    with store.reader() as con:
+        assert con.execute("SELECT count(*) FROM runs WHERE stage = 'compare'").fetchone() == (0,)
+        assert con.execute("SELECT count(*) FROM comparisons").fetchone() == (0,)
+        assert con.execute("SELECT count(*) FROM frames").fetchone() == (3 * 48,)

@@ -149,19 +149,17 @@ def test_obstacle_in_path_truth(small_drive):
 def test_site_changes_between_versions(small_drive):
     site = json.loads((small_drive / "site.json").read_text())
     changes = {c["object"]: c["change"] for c in site["changes"]}
-    assert changes == {"box_1": "moved", "bin_1": "removed", "chair_1": "moved", "box_3": "added",
+    assert changes == {"box_1": "moved", "bin_2": "removed", "chair_1": "moved", "box_3": "added",
                        "chair_2": "added"}
     truth = ("footprint_from", "footprint_to", "observed", "expected")
     assert [{k: v for k, v in c.items() if k not in truth} for c in site["changes"]] == site_changes("v1", "v2")
-    # What a detector can see: bin_1 never comes into v1's view (it stands 43 degrees right of the
-    # first camera, outside its 65-degree field), and chair_1's new place only at the edge of
-    # v2's turn, so only its removal is observed.
-    seen = {c["object"]: c["observed"] for c in site["changes"]}
-    assert seen["bin_1"]["from"]["seen"] == 0.0
-    assert {c["object"]: c["expected"] for c in site["changes"]} == {
-        "box_1": "moved", "bin_1": "unobserved", "chair_1": "removed", "box_3": "added", "chair_2": "added"}
+    # Every change of the demo stands where both drives look: a detector can see each as it is.
+    for c in site["changes"]:
+        for place, seen in c["observed"].items():
+            assert seen["observed"] and seen["seen"] > 0.3 and seen["looked_other"] > 0.3, (c["object"], place)
+    assert {c["object"]: c["expected"] for c in site["changes"]} == changes
     v1 = {o["name"] for o in json.loads((small_drive / "v1" / "drive.json").read_text())["objects"]}
     v2 = {o["name"] for o in json.loads((small_drive / "v2" / "drive.json").read_text())["objects"]}
-    assert v1 - v2 == {"bin_1"} and v2 - v1 == {"box_3", "chair_2"}
+    assert v1 - v2 == {"bin_2"} and v2 - v1 == {"box_3", "chair_2"}
     for name in v2:
         assert (small_drive / "v2" / "meshes" / f"{name}.ply").exists()
