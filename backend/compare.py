@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -37,6 +37,7 @@ from reconstruction.changes import (
     change_objects,
     downsample,
 )
+from reconstruction.appearance import AppearanceConfig, SameObject
 from reconstruction.localise import Drive, FrameFeatures, LocaliseConfig, localise
 from reconstruction.register import RegisterConfig, Registration, assess, register
 from reconstruction.sfm import camera_matrix
@@ -55,6 +56,8 @@ class CompareConfig:
     #: Refine the ICP's registration by localising B's frames in A's sparse model (None: don't).
     localise: LocaliseConfig | None = field(default_factory=LocaliseConfig)
     changes: ChangeConfig = field(default_factory=ChangeConfig)
+    #: Pair removed and added objects as moves by their images (None: by label, size and colour).
+    appearance: AppearanceConfig | None = field(default_factory=AppearanceConfig)
 
 
 @dataclass
@@ -105,12 +108,14 @@ def _views(workspace: Workspace, con: duckdb.DuckDBPyConnection, site: str, vers
 
 
 @contextmanager
-def _drive(workspace: Workspace, site: str, version: str, vid: int) -> Iterator[Drive | None]:
+def open_drive(workspace: Workspace, site: str, version: str, vid: int | None = None) -> Iterator[Drive | None]:
     """The version's posed frames and their SIFT features (from its SfM database) for
     :func:`~reconstruction.localise.localise`; None when the database is gone."""
     folder = workspace.version_dir(site, version)
     db_path = folder / "colmap" / "database.db"
-    with workspace.store().reader() as con:
+    store = workspace.store()
+    with store.reader() as con:
+        vid = store.require_version(con, site, version) if vid is None else vid
         rows = con.execute("SELECT idx, image_path, cam_from_world, camera_model, camera_params FROM frames "
                            "WHERE version_id = ? AND registered ORDER BY idx", [vid]).fetchall()
         tracks = con.execute("SELECT t.frame_idx, t.u, t.v, p.x, p.y, p.z FROM point_tracks t JOIN sparse_points p "
@@ -146,14 +151,12 @@ def _drive(workspace: Workspace, site: str, version: str, vid: int) -> Iterator[
         yield Drive(poses, K, features)
 
 
-def _localised(ctx: StageContext, vid_a: int, vid_b: int, struct: tuple[np.ndarray, np.ndarray],
-               reg: Registration) -> tuple[Registration, dict]:
+def _localised(drives: tuple[Drive | None, Drive | None], struct: tuple[np.ndarray, np.ndarray], reg: Registration,
+               cfg: CompareConfig) -> tuple[Registration, dict]:
     """The ICP's registration ``reg`` refined by localising B's frames in A's model, when that
     localises enough frames and fits the structure as well (within 5 points of inlier share)."""
-    cfg: CompareConfig = ctx.config
-    ws = ctx.workspace
-    with _drive(ws, ctx.site, cfg.reference, vid_a) as a, _drive(ws, ctx.site, ctx.version, vid_b) as b:
-        loc = localise(a, b, reg.a_from_b, cfg.localise) if a is not None and b is not None else None
+    a, b = drives
+    loc = localise(a, b, reg.a_from_b, cfg.localise) if a is not None and b is not None else None
     if loc is None:
         return reg, {"used": False, "reason": "too few frames localised"}
     cand = assess(*struct, loc.a_from_b, "features", cfg.register)
@@ -175,16 +178,26 @@ def _analysis(map_a: PlyMap, map_b: PlyMap, views_a: list[DepthView], views_b: l
                    views_a, views_b, cfg)
 
 
+def load_views(workspace: Workspace, site: str, version_a: str, version_b: str, a_from_b: np.ndarray
+               ) -> tuple[list[DepthView], list[DepthView]]:
+    """Both versions' depth maps, posed in A's world frame (B's by ``a_from_b`` (4, 4))."""
+    store = workspace.store()
+    with store.reader() as con:
+        vid_a = store.require_version(con, site, version_a)
+        vid_b = store.require_version(con, site, version_b)
+        return (_views(workspace, con, site, version_a, vid_a, np.eye(4)),
+                _views(workspace, con, site, version_b, vid_b, a_from_b))
+
+
 def load_analysis(workspace: Workspace, site: str, version_a: str, version_b: str, a_from_b: np.ndarray,
                   cfg: ChangeConfig = ChangeConfig()) -> Analysis:
     """The per-point analysis of site/B against site/A under a registration ``a_from_b`` (4, 4),
     as the compare stage makes it (for measuring change-object settings without re-running it)."""
     store = workspace.store()
     with store.reader() as con:
-        vid_a, _, mesh_a = _map_row(con, store, site, version_a)
-        vid_b, _, mesh_b = _map_row(con, store, site, version_b)
-        views_a = _views(workspace, con, site, version_a, vid_a, np.eye(4))
-        views_b = _views(workspace, con, site, version_b, vid_b, a_from_b)
+        _, _, mesh_a = _map_row(con, store, site, version_a)
+        _, _, mesh_b = _map_row(con, store, site, version_b)
+    views_a, views_b = load_views(workspace, site, version_a, version_b, a_from_b)
     return _analysis(read_ply(workspace.version_dir(site, version_a) / mesh_a),
                      read_ply(workspace.version_dir(site, version_b) / mesh_b), views_a, views_b, a_from_b, cfg)
 
@@ -217,13 +230,16 @@ def run(ctx: StageContext) -> dict:
     map_a = read_ply(ws.version_dir(site, name_a) / mesh_a)
     map_b = read_ply(ws.version_dir(site, name_b) / mesh_b)
     bar = ctx.progress(3, f"compare with {name_a}", unit="step")
-    try:
+    with ExitStack() as stack:
+        stack.callback(bar.close)
+        drives = (stack.enter_context(open_drive(ws, site, name_a, vid_a)),
+                  stack.enter_context(open_drive(ws, site, name_b, vid_b)))
         bar.set_description(f"{site}/{name_b} compare: registering to {name_a}")
         struct = (map_a.xyz[np.isin(map_a.labels, STRUCTURE)], map_b.xyz[np.isin(map_b.labels, STRUCTURE)])
         reg = register(*struct, cfg.register)
         features = {"used": False, "reason": "not tried"}
         if reg.accepted and cfg.localise is not None:
-            reg, features = _localised(ctx, vid_a, vid_b, struct, reg)
+            reg, features = _localised(drives, struct, reg, cfg)
         bar.update()
         seconds = {"register": time.perf_counter() - t0}
         objects: list[ChangeObject] = []
@@ -231,20 +247,18 @@ def run(ctx: StageContext) -> dict:
         if reg.accepted:
             bar.set_description(f"{site}/{name_b} compare: visibility")
             t1 = time.perf_counter()
-            with store.reader() as con:
-                views_a = _views(ws, con, site, name_a, vid_a, np.eye(4))
-                views_b = _views(ws, con, site, name_b, vid_b, reg.a_from_b)
+            views_a, views_b = load_views(ws, site, name_a, name_b, reg.a_from_b)
             analysis = _analysis(map_a, map_b, views_a, views_b, reg.a_from_b, cfg.changes)
             bar.update()
             seconds["visibility"] = time.perf_counter() - t1
             bar.set_description(f"{site}/{name_b} compare: change objects")
             t2 = time.perf_counter()
-            objects = change_objects(analysis, cfg.changes)
+            same = SameObject(*drives, views_a, views_b, cfg.appearance) \
+                if cfg.appearance is not None and None not in drives else None
+            objects = change_objects(analysis, cfg.changes, same)
             seconds["objects"] = time.perf_counter() - t2
             states = (analysis.a, analysis.b)
         bar.update()
-    finally:
-        bar.close()
     seconds["total"] = time.perf_counter() - t0
     kinds = {k: sum(o.kind == k for o in objects) for k in ("added", "removed", "moved")}
     summary = {"reference": name_a, "status": "registered" if reg.accepted else "refused", "reason": reg.reason,

@@ -18,9 +18,12 @@ import time
 from dataclasses import fields, replace
 from pathlib import Path
 
-from backend.compare import load_analysis, load_comparison
+from contextlib import ExitStack
+
+from backend.compare import load_analysis, load_comparison, load_views, open_drive
 from backend.evaluate_changes import change_truth
 from backend.workspace import Workspace
+from reconstruction.appearance import AppearanceConfig, SameObject
 from reconstruction.changes import ChangeConfig, change_objects
 
 
@@ -39,6 +42,9 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a ChangeConfig field")
     ap.add_argument("--cache", type=Path, default=Path("/tmp/mapreview-analysis"))
     ap.add_argument("--false", action="store_true", help="list the false change objects")
+    ap.add_argument("--geometry", action="store_true",
+                    help="pair moves by label, size and colour instead of by the objects' images")
+    ap.add_argument("--min-matches", type=int, default=AppearanceConfig().min_matches)
     args = ap.parse_args()
     types = {f.name: f.type for f in fields(ChangeConfig)}
     changes = {}
@@ -68,7 +74,13 @@ def main() -> None:
             analysis = load_analysis(ws, site, truth.version_a, truth.version_b, comp.a_from_b, cfg)
             cached.write_bytes(pickle.dumps(analysis))
             print(f"{spec}: analysed in {time.perf_counter() - t0:.0f} s")
-        objects = change_objects(analysis, cfg)
+        with ExitStack() as stack:
+            same = None
+            if not args.geometry:
+                drives = [stack.enter_context(open_drive(ws, site, v)) for v in (truth.version_a, truth.version_b)]
+                views = load_views(ws, site, truth.version_a, truth.version_b, comp.a_from_b)
+                same = SameObject(*drives, *views, replace(AppearanceConfig(), min_matches=args.min_matches))
+            objects = change_objects(analysis, cfg, same)
         r = truth.score(objects)
         for k in total:
             total[k] += r[k]
@@ -88,7 +100,8 @@ def main() -> None:
           f"({total['changes_found'] / n:.0%}), correct {total['changes_correct']:.0f} "
           f"({total['changes_correct'] / n:.0%}), false {total['false_changes']:.0f} "
           f"({total['false_changes'] / max(total['driven_m'], 1e-9) * 10:.2f} per 10 m), "
-          f"unobserved reported {total['unobserved_reported']:.0f}   settings: {changes or 'defaults'}")
+          f"unobserved reported {total['unobserved_reported']:.0f}   settings: {changes or 'defaults'}, moves by "
+          + ("label, size and colour" if args.geometry else f"images (>= {args.min_matches} matches)"))
 
 
 if __name__ == "__main__":

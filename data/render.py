@@ -7,12 +7,13 @@ z forward) to those continuous pixel coordinates.
 
 from __future__ import annotations
 
+import zlib
 from dataclasses import dataclass
 
 import numpy as np
 import open3d as o3d
 
-from data.scene import CEILING_Z, SceneObject
+from data.scene import CEILING_Z, Placement, SceneObject
 from data.textures import GLOSS, Noise, material_color
 
 
@@ -89,8 +90,13 @@ class SiteRenderer:
             p, n = points[sel], normals[sel]
             # Face the normal towards the camera (thin parts are seen from both sides).
             n = np.where((_dot(n, view[sel]) > 0)[:, None], -n, n)
-            u, v = _triplanar(p, n)
-            albedo = material_color(obj.material, u, v, self.noise, salt=index)
+            if obj.placement is not None:  # an obstacle keeps its look when it moves: its own frame, its own salt
+                u, v = _triplanar(*_local(p, n, obj.placement))
+                salt = zlib.crc32(obj.name.encode()) % 100_000
+            else:
+                u, v = _triplanar(p, n)
+                salt = index
+            albedo = material_color(obj.material, u, v, self.noise, salt=salt)
             rgb[sel] = self._shade(albedo, p, n, view[sel], obj.material)
         if noise_sigma > 0:
             rgb += (rng or np.random.default_rng(0)).normal(0, noise_sigma / 255.0, rgb.shape).astype(np.float32)
@@ -135,6 +141,13 @@ def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """(N,) row-wise dot products of (N, 3) arrays, summed in ``np.sum``'s order (the same
     values) without its slow reduction over a length-3 axis."""
     return a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2]
+
+
+def _local(p: np.ndarray, n: np.ndarray, at: Placement) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) world points and normals in an obstacle's own frame (its footprint centre, its yaw)."""
+    c, s = np.cos(at.yaw), np.sin(at.yaw)
+    R = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]], np.float32)  # world -> object: Rz(-yaw)
+    return (p - np.array([at.x, at.y, 0.0], np.float32)) @ R.T, n @ R.T
 
 
 def _triplanar(p: np.ndarray, n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

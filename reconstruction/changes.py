@@ -26,7 +26,7 @@ within ``max_move_m`` pair up as one *moved* object (closest pairs first).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -36,6 +36,8 @@ from sklearn.cluster import DBSCAN
 from perception.labels import Label
 
 SAME, CHANGED, UNOBSERVED = 0, 1, 2
+#: ``same(removed, added)`` -> how sure it is that they are one object (0: not).
+SameTest = Callable[["ChangeObject", "ChangeObject"], float]
 
 
 @dataclass(frozen=True)
@@ -241,20 +243,27 @@ def _merge_parts(parts: list[np.ndarray], xyz: np.ndarray, gap_m: float) -> list
     return [np.concatenate(g) for g in groups.values()]
 
 
-def _pair_moves(removed: list[ChangeObject], added: list[ChangeObject], cfg: ChangeConfig) -> list[ChangeObject]:
+def _pair_moves(removed: list[ChangeObject], added: list[ChangeObject], cfg: ChangeConfig,
+                same: SameTest | None = None) -> list[ChangeObject]:
     pairs = []
     for i, r in enumerate(removed):
         for j, a in enumerate(added):
             d = float(np.linalg.norm(r.centre[:2] - a.centre[:2]))
+            if d > cfg.max_move_m or r.label != a.label:
+                continue
+            if same is not None:  # their images say whether it is one object
+                score = same(r, a)
+                if score > 0:
+                    pairs.append((-score, d, i, j))
+                continue
             hr = min(r.size[2], a.size[2]) / max(r.size[2], a.size[2], 1e-6)
             area = [float(np.prod(o.size[:2])) for o in (r, a)]
             ar = min(area) / max(max(area), 1e-9)
             look = float(np.linalg.norm(r.color - a.color))
-            if (d <= cfg.max_move_m and r.label == a.label and hr >= cfg.min_height_ratio and ar >= cfg.min_area_ratio
-                    and look <= cfg.max_color_distance):
-                pairs.append((d, i, j))
+            if hr >= cfg.min_height_ratio and ar >= cfg.min_area_ratio and look <= cfg.max_color_distance:
+                pairs.append((0, d, i, j))
     used_r, used_a, moved = set(), set(), []
-    for d, i, j in sorted(pairs):
+    for _, d, i, j in sorted(pairs):
         if i in used_r or j in used_a:
             continue
         used_r.add(i)
@@ -295,10 +304,13 @@ def analyse(a_points: tuple[np.ndarray, np.ndarray, np.ndarray], b_points: tuple
     return Analysis(sa, sb, a_by_a, a_by_b, b_by_b, b_by_a, [v.idx for v in views_a], [v.idx for v in views_b])
 
 
-def change_objects(an: Analysis, cfg: ChangeConfig = ChangeConfig()) -> list[ChangeObject]:
-    """Cluster A's changed points into removed objects and B's into added ones; pair moves.
+def change_objects(an: Analysis, cfg: ChangeConfig = ChangeConfig(), same: SameTest | None = None
+                   ) -> list[ChangeObject]:
+    """Cluster A's changed points into removed objects and B's into added ones; pair moves:
+    by ``same(removed, added)`` (> 0: one object, the larger the surer; e.g. their images,
+    :class:`reconstruction.appearance.SameObject`) when given, else by label, size and colour.
     Largest first."""
     removed = _clusters(an.a, "removed", an.a_looked_by_a, an.a_looked_by_b, an.frames_a, an.frames_b, cfg)
     added = _clusters(an.b, "added", an.b_looked_by_b, an.b_looked_by_a, an.frames_b, an.frames_a, cfg)
-    objs = _pair_moves(removed, added, cfg)
+    objs = _pair_moves(removed, added, cfg, same)
     return sorted(objs, key=lambda o: -o.volume_m3)

@@ -1,0 +1,137 @@
+"""The parts of a comparison on exact synthetic inputs: the similarity from localised frames,
+the same-object test of a move's two places, and the visibility states and change objects of
+a box that one drive saw and the other saw through."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from perception.labels import Label
+from reconstruction.appearance import AppearanceConfig, ObjectFeatures, agreeing_matches
+from reconstruction.changes import (
+    CHANGED,
+    SAME,
+    UNOBSERVED,
+    ChangeConfig,
+    DepthView,
+    analyse,
+    change_objects,
+)
+from reconstruction.localise import _fit
+
+
+def _similarity(scale: float, yaw_deg: float, t) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = scale * Rotation.from_euler("z", yaw_deg, degrees=True).as_matrix()
+    T[:3, 3] = t
+    return T
+
+
+def test_the_fit_recovers_the_similarity_between_two_sets_of_poses():
+    rng = np.random.default_rng(0)
+    own = np.tile(np.eye(4), (12, 1, 1))
+    own[:, :3, :3] = Rotation.from_euler("z", rng.uniform(-180, 180, (12, 1)), degrees=True).as_matrix()
+    own[:, :3, 3] = rng.uniform(-5, 5, (12, 3)) * [1, 1, 0.05]
+    T = _similarity(1.03, 37.0, [2.5, -1.0, 0.02])
+    in_a = np.einsum("ij,njk->nik", T, own)
+    in_a[:, :3, :3] /= 1.03  # poses keep orthonormal rotations
+    got = _fit(own, in_a)
+    assert np.allclose(got, T, atol=1e-9)
+
+
+def _features(points: np.ndarray, descriptors: np.ndarray) -> ObjectFeatures:
+    return ObjectFeatures(descriptors.astype(np.float32), points)
+
+
+def test_features_that_move_together_agree_and_others_do_not():
+    rng = np.random.default_rng(1)
+    desc = rng.integers(0, 255, (40, 128)).astype(np.float32)
+    before = rng.uniform([-0.3, -0.3, 0.1], [0.3, 0.3, 0.8], (40, 3))
+    yaw = np.radians(70)
+    R = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
+    after = before @ R.T + [2.0, 1.0, 0.0]
+    cfg = AppearanceConfig()
+    # The same object moved 2.2 m and turned 70 degrees: every feature agrees.
+    assert agreeing_matches(_features(before, desc), _features(after, desc), cfg) == 40
+    # The same features scattered (another object that happens to look alike): few agree.
+    scattered = rng.uniform([1.5, 0.5, 0.1], [2.5, 1.5, 0.8], (40, 3))
+    assert agreeing_matches(_features(before, desc), _features(scattered, desc), cfg) < cfg.min_matches
+    # Another look altogether: nothing matches.
+    other = rng.integers(0, 255, (40, 128)).astype(np.float32)
+    assert agreeing_matches(_features(before, desc), _features(after, other), cfg) == 0
+    # Lifted off the floor is no move.
+    assert agreeing_matches(_features(before, desc), _features(after + [0, 0, 0.5], desc), cfg) == 0
+
+
+def _view(idx: int, centre, target, scene_depth) -> DepthView:
+    """A 160x120 camera at ``centre`` looking at ``target``, its depth ray-cast by ``scene_depth``."""
+    K = np.array([[100.0, 0, 80], [0, 100, 60], [0, 0, 1]])
+    z = np.asarray(target, float) - centre
+    z /= np.linalg.norm(z)
+    x = np.cross(z, [0, 0, 1.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z])  # rows: camera axes in the world
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, -R @ centre
+    u, v = np.meshgrid(np.arange(160) + 0.5, np.arange(120) + 0.5)
+    rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K).T @ R  # world directions, z = 1 in camera
+    return DepthView(idx, scene_depth(np.asarray(centre, float), rays).astype(np.float32), K, T)
+
+
+def _scene(with_box: bool):
+    """A floor (z = 0), a wall at x = 4, and (optionally) a 0.4 m box standing at (2, 0)."""
+    def depth(c, rays):
+        best = np.full(rays.shape[:2], np.inf)
+        t = np.where(rays[..., 2] < 0, -c[2] / np.minimum(rays[..., 2], -1e-9), np.inf)  # floor
+        best = np.minimum(best, t)
+        t = np.where(rays[..., 0] > 0, (4 - c[0]) / np.maximum(rays[..., 0], 1e-9), np.inf)  # wall
+        best = np.minimum(best, t)
+        if with_box:
+            lo, hi = np.array([1.8, -0.2, 0.0]), np.array([2.2, 0.2, 0.4])
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t0, t1 = (lo - c) / rays, (hi - c) / rays
+            near = np.nanmax(np.minimum(t0, t1), axis=-1)
+            far = np.nanmin(np.maximum(t0, t1), axis=-1)
+            best = np.where((near <= far) & (near > 0), np.minimum(best, near), best)
+        return best  # ray parameter = depth along the camera's z (rays have z = 1 in the camera)
+    return depth
+
+
+def _surface(with_box: bool) -> np.ndarray:
+    g = np.arange(0, 4, 0.03)
+    floor = np.array([[x, y, 0.0] for x in g for y in np.arange(-1.5, 1.5, 0.03)])
+    wall = np.array([[4.0, y, z] for y in np.arange(-1.5, 1.5, 0.03) for z in np.arange(0, 2, 0.03)])
+    parts = [floor, wall]
+    if with_box:
+        s = np.arange(-0.2, 0.2001, 0.03)
+        h = np.arange(0, 0.4001, 0.03)
+        parts += [np.array([[1.8, y, z] for y in 0 + s for z in h]), np.array([[2 + x, y, 0.4] for x in s for y in s]),
+                  np.array([[2 + x, -0.2, z] for x in s for z in h]), np.array([[2 + x, 0.2, z] for x in s for z in h])]
+    return np.vstack(parts)
+
+
+def test_a_box_seen_through_by_the_other_drive_is_removed_and_an_unseen_place_is_not():
+    # Drive A: the box stands; drive B: it is gone. Both drive along x, looking ahead; B also
+    # never sees the floor behind the start (x < 0.5) nor beyond y = 1.2.
+    views_a = [_view(i, np.array([x, 0.4, 0.3]), [x + 2, 0.0, 0.1], _scene(True)) for i, x in enumerate((0.0, 0.4, 0.8))]
+    views_b = [_view(i, np.array([x, -0.4, 0.3]), [x + 2, 0.0, 0.1], _scene(False)) for i, x in enumerate((0.0, 0.4, 0.8))]
+    xyz_a, xyz_b = _surface(True), _surface(False)
+    labels_a = np.where(xyz_a[:, 2] > 0.01, Label.OBSTACLE, Label.FLOOR).astype(np.uint8)
+    labels_a[xyz_a[:, 0] >= 3.99] = Label.WALL
+    labels_b = np.where(xyz_b[:, 0] >= 3.99, Label.WALL, Label.FLOOR).astype(np.uint8)
+    rgb_a, rgb_b = np.full((len(xyz_a), 3), 120, np.uint8), np.full((len(xyz_b), 3), 120, np.uint8)
+    cfg = ChangeConfig(min_cluster_points=20)
+    an = analyse((xyz_a, labels_a, rgb_a), (xyz_b, labels_b, rgb_b), views_a, views_b, cfg)
+    # The box's surface B saw through is removed (but its foot, within 10 cm of B's floor, is not).
+    on_box = (np.abs(xyz_a[:, 0] - 2) <= 0.21) & (np.abs(xyz_a[:, 1]) <= 0.21) & (xyz_a[:, 2] > 0.11)
+    seen = an.a.state[on_box] != UNOBSERVED
+    assert seen.mean() > 0.5 and (an.a.state[on_box][seen] == CHANGED).all()
+    # The wall and the floor in view are the same in both; B never looked behind itself.
+    assert (an.a.state[(xyz_a[:, 0] >= 3.99) & (an.a.state != UNOBSERVED)] == SAME).all()
+    assert (an.a.state[xyz_a[:, 0] < 0.2] == UNOBSERVED).all()
+    assert not (an.b.state == CHANGED).any()  # nothing appeared
+    (obj,) = change_objects(an, cfg)
+    assert obj.kind == "removed" and obj.label == "obstacle" and obj.frames_a and obj.frames_b
+    assert np.allclose(obj.centre[:2], [2.0, 0.0], atol=0.1) and 0.25 < obj.size[2] < 0.45
