@@ -4,7 +4,8 @@ All geometry is in A's world frame (Z up, metres); B's points and cameras are ma
 the registration first.
 
 **Per point** (:func:`surface_states`): a point of one map is tested against the other drive's
-depth maps. Each of the other frames that has the point in view and a depth at its pixel votes:
+depth maps. Each of the other frames that has the point in view, nearer than ``depth_max_m``,
+and a depth at its pixel votes:
 *present* when its depth agrees with the point's (within ``max(depth_tol_m, depth_tol_rel x
 depth)``), *free* when it saw beyond the point (the place is empty in the other version);
 a depth in front of the point (an occluder) is no vote. A point is
@@ -47,7 +48,9 @@ class ChangeConfig:
     voxel_m: float = 0.03  #: the points analysed: each map voxel-downsampled to this
     depth_tol_m: float = 0.06
     depth_tol_rel: float = 0.04
-    depth_max_m: float = 6.0  #: other frames' depths beyond this do not vote (stereo is poor there)
+    #: Points further than this from a frame get no vote from it (stereo is poor there); what
+    #: the frame saw behind them may be further: a far wall seen past a point is still free space.
+    depth_max_m: float = 6.0
     min_free_votes: int = 2
     free_ratio: float = 2.0  #: free votes at least this many times the present ones
     distance_m: float = 0.1  #: no surface of the other map within this
@@ -58,6 +61,11 @@ class ChangeConfig:
     merge_gap_m: float = 0.4
     min_cluster_points: int = 100
     min_extent_m: float = 0.15  #: the largest side of a change object's box
+    #: At least this share of the whole object in its own map (its changed points grown through
+    #: the non-structure points connected to them) must be changed: a sliver seen through at
+    #: the edge of what the other drive looked at, or a fringe of a surface the registration
+    #: left a few centimetres off, is not a change of the object.
+    min_changed_share: float = 0.05
     #: An object stands on the floor: its lowest changed point is at most this high.
     max_base_m: float = 0.3
     max_move_m: float = 5.0
@@ -103,7 +111,7 @@ def votes(xyz: np.ndarray, views: Sequence[DepthView], cfg: ChangeConfig = Chang
         T = np.asarray(v.cam_from_world, float)
         pc = xyz @ T[:3, :3].T.astype(np.float32) + T[:3, 3].astype(np.float32)
         z = pc[:, 2]
-        ok = z > 0.1
+        ok = (z > 0.1) & (z < cfg.depth_max_m)
         idx = np.flatnonzero(ok)
         uv = (pc[idx] / z[idx, None]) @ np.asarray(v.K, np.float32).T
         u, w = np.floor(uv[:, 0]).astype(np.int64), np.floor(uv[:, 1]).astype(np.int64)
@@ -111,7 +119,7 @@ def votes(xyz: np.ndarray, views: Sequence[DepthView], cfg: ChangeConfig = Chang
         inside = (u >= 0) & (u < wd) & (w >= 0) & (w < h)
         idx, u, w = idx[inside], u[inside], w[inside]
         d = v.depth[w, u]
-        known = np.isfinite(d) & (d > 0) & (d < cfg.depth_max_m)
+        known = np.isfinite(d) & (d > 0)
         idx, d = idx[known], d[known]
         zi = z[idx]
         tol = np.maximum(cfg.depth_tol_m, cfg.depth_tol_rel * zi)
@@ -206,6 +214,8 @@ def _clusters(states: SurfaceStates, kind: str, own_looked: np.ndarray, other_lo
         lo, hi = p.min(axis=0), p.max(axis=0)
         if (hi - lo).max() < cfg.min_extent_m or lo[2] > cfg.max_base_m:
             continue
+        if _changed_share(states, members, cfg) < cfg.min_changed_share:
+            continue
         lo = np.r_[lo[:2], 0.0]  # it stands on the floor
         labs, counts = np.unique(states.labels[members], return_counts=True)
         label = Label(int(labs[np.argmax(counts)])).name.lower()
@@ -219,6 +229,20 @@ def _clusters(states: SurfaceStates, kind: str, own_looked: np.ndarray, other_lo
                                 outline=_hull(p[:, :2].astype(float)),
                                 color=states.rgb[members].astype(float).mean(axis=0)))
     return out
+
+
+def _changed_share(states: SurfaceStates, members: np.ndarray, cfg: ChangeConfig) -> float:
+    """The share of the whole object (its changed ``members`` and the points of its own map
+    connected to them within ``cluster_eps_m``, floor, walls and ceiling aside) that changed."""
+    p = states.xyz
+    lo, hi = p[members].min(axis=0) - 1.0, p[members].max(axis=0) + 1.0
+    structure = np.isin(states.labels, [Label.FLOOR, Label.WALL, Label.CEILING])
+    near = np.flatnonzero(np.all((p >= lo) & (p <= hi), axis=1) & ~structure & (p[:, 2] > cfg.min_height_m)
+                          & (p[:, 2] < cfg.max_height_m))
+    near = np.union1d(near, members)
+    ids = DBSCAN(eps=cfg.cluster_eps_m, min_samples=1).fit_predict(p[near])
+    whole = near[np.isin(ids, np.unique(ids[np.isin(near, members)]))]
+    return float((states.state[whole] == CHANGED).mean())
 
 
 def _merge_parts(parts: list[np.ndarray], xyz: np.ndarray, gap_m: float) -> list[np.ndarray]:
