@@ -146,7 +146,12 @@ def integrate(frames: Iterable[FusionFrame], voxel_m: float, cfg: FusionConfig =
         color = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(f.color.astype(np.float32) / 255.0)))
         K = o3c.Tensor(np.asarray(f.K, np.float64))
         T = o3c.Tensor(_extrinsic(np.asarray(f.cam_from_world, np.float64)))
-        blocks = vbg.compute_unique_block_coordinates(depth, K, T, 1.0, depth_max, trunc_mult)
+        try:
+            blocks = vbg.compute_unique_block_coordinates(depth, K, T, 1.0, depth_max, trunc_mult)
+        except RuntimeError as exc:  # open3d aborts on a frame whose depth touches no block
+            if "No block is touched" not in str(exc):
+                raise
+            continue
         vbg.integrate(blocks, depth, color, K, K, T, 1.0, depth_max, trunc_mult)
         n += 1
     if n == 0:

@@ -50,7 +50,18 @@ def test_demo_end_to_end(demo_run, tmp_path):
 
     comp = load_comparison(Workspace(ws), "demo", "v1", "v2")
     assert comp.status == "registered" and comp.registration["inlier_share"] > 0.8
+    assert comp.registration["start"] == "features"  # the ICP's fit, refined by localising v2's frames in v1
     assert any(o.kind == "moved" and abs(o.distance_m - 2.08) < 0.3 for o in comp.changes)
+    # Against the truth (issue 23): registration within 2 cm and 0.5 degrees, the moved box
+    # typed as a move (by its images), no change where a drive did not look.
+    from backend.evaluate_changes import eval_changes
+
+    ev = eval_changes(Workspace(ws), "demo")
+    assert ev["registration_error_m"] < 0.02 and ev["registration_error_deg"] < 0.5
+    assert ev["changes_true"] == 5 and ev["changes_found"] >= 4 and ev["false_per_10m"] <= 1.0
+    assert ev["unobserved_reported"] == 0
+    assert {p["object"]: p["correct"] for p in ev["per_change"]}["box_1"]
+    assert comp.summary["seconds"]["total"] < 120  # RESULTS: under 60 s on 2 cores, with room for a busy machine
 
     assert main(["--workspace", str(ws), "status", "--json", str(tmp_path / "status.json")]) == 0
     status = json.loads((tmp_path / "status.json").read_text())
