@@ -1,8 +1,13 @@
 """The ``compare`` stage: register version B of a site into version A's world frame, find
 what changed (visibility-aware), and store the comparison and its change objects.
 
+Registration: ICP on floor and walls (:mod:`reconstruction.register`), refined by localising
+B's frames in A's sparse model (:mod:`reconstruction.localise`, features from each version's
+SfM database). Changes: :mod:`reconstruction.changes`; moves paired by the objects' images
+(:mod:`reconstruction.appearance`).
+
 Recorded as a run of B's stage ``compare`` whose config names the reference A. Writes
-``B/compare-XXXXXXXX/states-A.npz`` (per analysed point of each map: position in A's frame,
+``B/compare-A-XXXXXXXX/states.npz`` (per analysed point of each map: position in A's frame,
 label, state, distance to the other map) and one ``comparisons`` row with its
 ``change_objects``, in one transaction. A refused registration is stored too (status
 ``refused`` with its reason), so the viewer and ``eval`` can say why.
@@ -110,7 +115,7 @@ def _views(workspace: Workspace, con: duckdb.DuckDBPyConnection, site: str, vers
 @contextmanager
 def open_drive(workspace: Workspace, site: str, version: str, vid: int | None = None) -> Iterator[Drive | None]:
     """The version's posed frames and their SIFT features (from its SfM database) for
-    :func:`~reconstruction.localise.localise`; None when the database is gone."""
+    :func:`~reconstruction.localise.localise`; None when the database is gone or unreadable."""
     folder = workspace.version_dir(site, version)
     db_path = folder / "colmap" / "database.db"
     store = workspace.store()
@@ -131,7 +136,12 @@ def open_drive(workspace: Workspace, site: str, version: str, vid: int | None = 
         poses[int(idx)], names[int(idx)] = np.linalg.inv(T), Path(image).name
     K = camera_matrix(rows[0][3], rows[0][4])
     fi = tracks["frame_idx"]
-    with pycolmap.Database.open(db_path) as db:
+    try:
+        opened = pycolmap.Database.open(db_path)
+    except Exception:  # noqa: BLE001 -- a damaged database: compare without features (the ICP's fit, moves by size)
+        yield None
+        return
+    with opened as db:
         ids = {im.name: im.image_id for im in db.read_all_images()}
 
         def features(idx: int) -> FrameFeatures:
