@@ -61,6 +61,9 @@ class ChangeConfig:
     merge_gap_m: float = 0.4
     min_cluster_points: int = 100
     min_extent_m: float = 0.15  #: the largest side of a change object's box
+    #: ... and its footprint's smaller side: thinner is a fragment of a wall or panel fused a few
+    #: centimetres off in one version, not an object standing on the floor.
+    min_thickness_m: float = 0.1
     #: At least this share of the whole object in its own map (its changed points grown through
     #: the non-structure points connected to them) must be changed: a sliver seen through at
     #: the edge of what the other drive looked at, or a fringe of a surface the registration
@@ -212,7 +215,7 @@ def _clusters(states: SurfaceStates, kind: str, own_looked: np.ndarray, other_lo
             continue
         p = states.xyz[members]
         lo, hi = p.min(axis=0), p.max(axis=0)
-        if (hi - lo).max() < cfg.min_extent_m or lo[2] > cfg.max_base_m:
+        if (hi - lo).max() < cfg.min_extent_m or (hi - lo)[:2].min() < cfg.min_thickness_m or lo[2] > cfg.max_base_m:
             continue
         if _changed_share(states, members, cfg) < cfg.min_changed_share:
             continue
