@@ -46,6 +46,8 @@ KIND_CATEGORY = {"added": "new object", "removed": "removed object", "moved": "m
 #: Width (pixels) of each frame in the before / after pair.
 PAIR_WIDTH = 320
 _NONE = "(none)"
+#: The change list's first entry: picking any change (the first included) is then a change of value.
+_PICK = "(pick a change)"
 
 
 def distance_colors(distance_m: np.ndarray, state: np.ndarray, tolerance_m: float) -> np.ndarray:
@@ -283,7 +285,7 @@ class ComparePanel:
                 s.layer_on[layer].value = False
             self.summary.content = _summary(c)
             names = [change_name(k, o) for k, o in enumerate(c.changes, start=1)]
-            self.pick.options = names or [_NONE]
+            self.pick.options = [_PICK, *names] if names else [_NONE]
             self.pick.value = self.pick.options[0]
             self.list_md.content = (f"{len(names)} change object(s): " + ", ".join(
                 f"{sum(o.kind == k for o in c.changes)} {k}" for k in ("added", "removed", "moved"))
@@ -378,7 +380,7 @@ class ComparePanel:
 
     # -- one change ------------------------------------------------------------------------------------
     def _picked(self) -> None:
-        if self.current is None or self.pick.value == _NONE:
+        if self.current is None or self.pick.value in (_NONE, _PICK):
             return
         k = int(self.pick.value.split()[0][1:])
         if k != self.change:

@@ -13,7 +13,7 @@ from conftest import wait_for
 
 from backend.bcf import read_bcf
 from backend.review import list_annotations
-from viewer.compare import KIND_COLORS, VERSION_COLORS
+from viewer.compare import KIND_COLORS, VERSION_COLORS, change_name
 
 pytestmark = pytest.mark.slow
 
@@ -104,7 +104,8 @@ def test_picking_a_change_shows_the_frames_of_a_and_b(ui):
     changes = panel.current.comparison.changes
     k = next(i for i, o in enumerate(changes, start=1) if o.kind == "moved")
     before = np.asarray(ui.session.client.camera.position)
-    ui.choose("Change", panel.pick.options[k - 1])
+    assert panel.change is None  # opening shows the whole comparison; nothing is picked yet
+    ui.choose("Change", change_name(k, changes[k - 1]))
     wait_for(lambda: panel.change == k and panel.pair.visible, 10, "the change picked")
     o = changes[k - 1]
     wait_for(lambda: np.linalg.norm(np.asarray(ui.session.client.camera.look_at)[:2] - o.centre[:2]) < 0.2, 10,
