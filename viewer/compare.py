@@ -475,7 +475,10 @@ def _point_size(passed: int, shown: int) -> float:
 
 def _summary(c: Comparison) -> str:
     reg = c.registration
-    return (f"**{c.version_b}** registered to **{c.version_a}**: residual {reg['residual_m'] * 100:.1f} cm, "
+    feats = c.summary.get("features") or {}
+    how = (f"by {feats['frames']} of {feats['tried']} frames localised in {c.version_a}'s model"
+           if feats.get("used") else f"by ICP on floor and walls (from {reg['start']})")
+    return (f"**{c.version_b}** registered to **{c.version_a}** {how}: residual {reg['residual_m'] * 100:.1f} cm, "
             f"{reg['inlier_share']:.0%} of floor and walls agree, yaw {reg['yaw_deg']:.2f}°, shift "
             f"{reg['translation_m']:.2f} m. Unobserved by the other drive: "
             + ", ".join(f"{v} {c.summary.get('unobserved_share', {}).get(k, 0):.0%}"
