@@ -91,20 +91,13 @@ def list_versions(workspace: Workspace) -> dict[str, list[str]]:
     return out
 
 
-def load_map_view(workspace: Workspace, site: str, version: str) -> MapView:
-    """Read site/version's map, frames, sparse points and perception verdicts."""
-    store = workspace.store()
-    with store.version_reader(site, version) as (con, vid):
-        frames = con.execute("SELECT idx, image_path, width, height, registered, unregistered_reason, cam_from_world, "
-                             "camera_model, camera_params FROM frames WHERE version_id = ? ORDER BY idx",
-                             [vid]).fetchall()
-        det = con.execute("SELECT frame_idx, module, verdict, artifact FROM detections WHERE version_id = ?",
-                          [vid]).fetchall()
-        row = con.execute("SELECT mesh_path, seen_path, voxel_m, run_id FROM maps WHERE version_id = ?", [vid]).fetchone()
-        sparse = con.execute("SELECT x, y, z, r, g, b FROM sparse_points WHERE version_id = ? ORDER BY point_id",
-                             [vid]).fetchnumpy()
-        perceive = store.last_run(con, site, version, "perceive")
-    folder = workspace.version_dir(site, version)
+def _frame_infos(con, folder: Path, vid: int) -> list[FrameInfo]:
+    """The version's frames with their poses, intrinsics, verdicts and overlays (drive order)."""
+    frames = con.execute("SELECT idx, image_path, width, height, registered, unregistered_reason, cam_from_world, "
+                         "camera_model, camera_params FROM frames WHERE version_id = ? ORDER BY idx",
+                         [vid]).fetchall()
+    det = con.execute("SELECT frame_idx, module, verdict, artifact FROM detections WHERE version_id = ?",
+                      [vid]).fetchall()
     by_frame: dict[int, dict] = {}
     for idx, module, verdict, artifact in det:
         by_frame.setdefault(idx, {})[module] = (verdict, artifact)
@@ -121,6 +114,25 @@ def load_map_view(workspace: Workspace, site: str, version: str) -> MapView:
         if d.get("fused", (None, None))[1]:
             info.overlay = folder / d["fused"][1]
         infos.append(info)
+    return infos
+
+
+def load_frames(workspace: Workspace, site: str, version: str) -> list[FrameInfo]:
+    """site/version's frames (as :func:`load_map_view` has them), without reading its map."""
+    with workspace.store().version_reader(site, version) as (con, vid):
+        return _frame_infos(con, workspace.version_dir(site, version), vid)
+
+
+def load_map_view(workspace: Workspace, site: str, version: str) -> MapView:
+    """Read site/version's map, frames, sparse points and perception verdicts."""
+    store = workspace.store()
+    folder = workspace.version_dir(site, version)
+    with store.version_reader(site, version) as (con, vid):
+        infos = _frame_infos(con, folder, vid)
+        row = con.execute("SELECT mesh_path, seen_path, voxel_m, run_id FROM maps WHERE version_id = ?", [vid]).fetchone()
+        sparse = con.execute("SELECT x, y, z, r, g, b FROM sparse_points WHERE version_id = ? ORDER BY point_id",
+                             [vid]).fetchnumpy()
+        perceive = store.last_run(con, site, version, "perceive")
     mesh, ptr, seen = None, np.zeros(1, np.int64), np.zeros(0, np.int32)
     if row is not None:
         mesh = read_ply(folder / row[0])

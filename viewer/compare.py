@@ -29,7 +29,8 @@ import viser
 from backend.compare import Comparison, compare_versions, load_comparison
 from backend.errors import MapreviewError
 from backend.lod import decimate
-from backend.mapview import FrameInfo
+from backend.mapview import FrameInfo, load_frames
+from backend.workspace import Workspace
 from reconstruction.changes import SAME, UNOBSERVED, ChangeConfig, ChangeObject
 
 if TYPE_CHECKING:
@@ -153,10 +154,22 @@ def frame_pair(frame_a: FrameInfo | None, frame_b: FrameInfo | None, corners_a: 
 class OpenComparison:
     """A stored comparison with its per-point states, as the sessions share it (read-only)."""
 
+    workspace: Workspace
     comparison: Comparison
     states: dict[str, dict[str, np.ndarray]] | None  #: see :meth:`Comparison.states`; None when refused
     _shown: dict[tuple, tuple[np.ndarray, int]] = field(default_factory=dict)
+    _frames: dict[str, dict[int, FrameInfo]] = field(default_factory=dict)
     _lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def best_frame(self, version: str, frames: list[int]) -> FrameInfo | None:
+        """The first of ``frames`` of ``version`` (A or B), or None (each version's frames are
+        read once, without its map)."""
+        if not frames:
+            return None
+        with self._lock:
+            if version not in self._frames:
+                self._frames[version] = {f.idx: f for f in load_frames(self.workspace, self.comparison.site, version)}
+            return self._frames[version].get(int(frames[0]))
 
     def shown(self, side: str, cut_m: float, unobserved: bool, budget: int) -> tuple[np.ndarray, int]:
         """(P,) indices of ``side``'s ("a" / "b") points a browser gets: at most ``cut_m`` high
@@ -188,7 +201,7 @@ def open_comparison(viewer: Viewer, site: str, a: str, b: str) -> OpenComparison
         if key not in cache:
             for old in [k for k in cache if k[:3] == key[:3]]:
                 del cache[old]
-            cache[key] = OpenComparison(c, c.states() if c.status == "registered" else None)
+            cache[key] = OpenComparison(viewer.workspace, c, c.states() if c.status == "registered" else None)
         return cache[key]
 
 
@@ -407,8 +420,8 @@ class ComparePanel:
         """The best frame of A and of B for change ``o``, side by side, its box on both (a moved
         object's old place on A, its new place on B)."""
         s, c = self.session, self.current.comparison
-        frame_a = _frame(s.viewer, c.site, c.version_a, o.frames_a)
-        frame_b = _frame(s.viewer, c.site, c.version_b, o.frames_b)
+        frame_a = self.current.best_frame(c.version_a, o.frames_a)
+        frame_b = self.current.best_frame(c.version_b, o.frames_b)
         was = box_corners(o.from_min, o.from_max) if o.from_min is not None else box_corners(o.box_min, o.box_max)
         now = box_corners(o.box_min, o.box_max)
         b_from_a = np.linalg.inv(c.a_from_b)
@@ -423,7 +436,7 @@ class ComparePanel:
         if o is None:
             return
         centre = o.centre
-        frame = _frame(s.viewer, self.site, self.current.comparison.version_a, o.frames_a)
+        frame = self.current.best_frame(self.current.comparison.version_a, o.frames_a)
         if frame is not None and frame.world_from_cam is not None:
             away = frame.world_from_cam[:3, 3] - centre
         else:
@@ -483,14 +496,4 @@ def _summary(c: Comparison) -> str:
             f"{reg['translation_m']:.2f} m. Unobserved by the other drive: "
             + ", ".join(f"{v} {c.summary.get('unobserved_share', {}).get(k, 0):.0%}"
                         for k, v in (("a", c.version_a), ("b", c.version_b))) + ".")
-
-
-def _frame(viewer: Viewer, site: str, version: str, frames: list[int]) -> FrameInfo | None:
-    """The first of ``frames`` of site/version, or None."""
-    if not frames:
-        return None
-    try:
-        return viewer.load(site, version).view.frame(int(frames[0]))
-    except MapreviewError:
-        return None
 
