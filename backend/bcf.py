@@ -2,8 +2,10 @@
 
 One topic per annotation: its GUID is the annotation's id; title, status, type (the category),
 author, creation and modification dates, description (the note), the note again as a comment,
-a viewpoint with the camera it was drawn from and the drawing as BCF lines, and a snapshot (a
-plan view of the map around the drawing, at most 1500 px). BCF coordinates are the map's world
+a viewpoint with the camera it was drawn from, the drawing as BCF lines and, selected, the IFC
+elements it touches (:func:`reconstruction.elements.touched`; their GUIDs are those of the same
+map's IFC export, :mod:`backend.ifc_export`, and the markup's header names its IfcProject and
+IfcBuildingStorey), and a snapshot (a plan view of the map around the drawing, at most 1500 px). BCF coordinates are the map's world
 frame: Z up, metres (the GLB export is Y up: glTF (x, y, z) = BCF (x, z, -y)).
 
 **Nothing is lost on import**: a topic's own files (markup, viewpoints, snapshots, documents)
@@ -32,6 +34,7 @@ import numpy as np
 from backend.errors import MapreviewError
 from backend.review import CATEGORIES, STATUSES, Annotation, list_annotations, save_annotation
 from backend.workspace import Workspace
+from reconstruction.elements import touched
 
 BCF_VERSIONS = ("2.1", "3.0")
 #: Largest side of a snapshot (pixels).
@@ -88,8 +91,17 @@ def _xml(root: ET.Element) -> bytes:
 
 
 # -- writing ------------------------------------------------------------------------------------------------
-def _visinfo(ann: Annotation, guid: str, version: str) -> bytes:
+def _visinfo(ann: Annotation, guid: str, version: str, components: list[tuple[str, str]] = ()) -> bytes:
+    """``components``: (IFC GUID, mapreview element key) of the elements the drawing touches."""
     root = ET.Element("VisualizationInfo", {"Guid": guid})
+    if components:
+        comps = _sub(root, "Components")
+        selection = _sub(comps, "Selection")
+        for ifc_guid, key in components:
+            c = _sub(selection, "Component", IfcGuid=ifc_guid)
+            _sub(c, "OriginatingSystem", "mapreview")
+            _sub(c, "AuthoringToolId", key)
+        _sub(comps, "Visibility", DefaultVisibility="true")
     cam = ann.camera or {}
     if not cam:  # a view from 10 m above the drawing (every viewpoint needs a camera in 3.0)
         centre = np.mean(ann.points, axis=0) if ann.points else np.zeros(3)
@@ -116,8 +128,14 @@ def _visinfo(ann: Annotation, guid: str, version: str) -> bytes:
 
 
 def _markup(ann: Annotation, guid: str, version: str, viewpoint: str, snapshot: str | None, vp_guid: str,
-            labels: list[str]) -> bytes:
+            labels: list[str], model: tuple[str, str] | None = None) -> bytes:
+    """``model``: the IFC GUIDs of the map's IfcProject and IfcBuildingStorey, named in the header."""
     root = ET.Element("Markup")
+    if model is not None:
+        header = _sub(root, "Header")
+        files = header if version == "2.1" else _sub(header, "Files")
+        _sub(files, "File", IfcProject=model[0], IfcSpatialStructureElement=model[1],
+             **{"isExternal" if version == "2.1" else "IsExternal": "true"})
     status = _STATUS_OUT.get(ann.status, ann.status)
     topic = _sub(root, "Topic", Guid=guid, TopicType=ann.category or "Issue", TopicStatus=status)
     _sub(topic, "Title", ann.title)
@@ -234,6 +252,14 @@ def export_bcf(workspace: Workspace, site: str, version: str, out: Path, *, bcf_
         raise MapreviewError(f"{out.parent}: no such folder")
     anns = list_annotations(workspace, site, version) if annotations is None else annotations
     view = load_map_view(workspace, site, version)
+    elements, model, ids = [], None, None
+    if view.mesh is not None and view.map_run is not None and anns:
+        from backend.ifc_export import IfcIds, element_guid, project_guid
+        from reconstruction.elements import map_elements
+
+        elements = map_elements(view.mesh).all()
+        ids = IfcIds(site, version, view.map_run)
+        model = (project_guid(site), element_guid(ids, "storey"))
     cloud = (view.mesh.xyz, view.mesh.rgb) if view.mesh is not None else (np.zeros((0, 3)), np.zeros((0, 3), np.uint8))
     if len(cloud[0]) > 400_000:
         keep = np.random.default_rng(0).choice(len(cloud[0]), 400_000, replace=False)
@@ -274,10 +300,12 @@ def export_bcf(workspace: Workspace, site: str, version: str, out: Path, *, bcf_
                 continue
             vp_guid = str(uuid.uuid5(uuid.UUID(guid), "viewpoint"))
             labels = ["mapreview"] + ([f"compared with {ann.compare_version}"] if ann.compare_version else [])
-            z.writestr(f"{guid}/viewpoint.bcfv", _visinfo(ann, vp_guid, bcf_version))
+            components = [(element_guid(ids, e.key), e.key) for e in touched(elements, np.asarray(ann.points))] \
+                if elements and ann.points else []
+            z.writestr(f"{guid}/viewpoint.bcfv", _visinfo(ann, vp_guid, bcf_version, components))
             z.writestr(f"{guid}/snapshot.png", snapshot_png(*cloud, ann))
             z.writestr(f"{guid}/markup.bcf", _markup(ann, guid, bcf_version, "viewpoint.bcfv", "snapshot.png", vp_guid,
-                                                     labels))
+                                                     labels, model))
     tmp = out.with_name(out.name + ".part")
     tmp.write_bytes(buf.getvalue())
     tmp.replace(out)

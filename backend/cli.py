@@ -142,8 +142,17 @@ def cmd_export(args: argparse.Namespace) -> int:
                          overwrite=args.force)
         print(out)
         return 0
-    files = export_map(ws, args.site, args.version, args.format, Path(args.out).expanduser(), overwrite=args.force,
-                       labels=parse_labels(args.labels), max_faces=args.max_faces, max_points=args.max_points)
+    from tqdm import tqdm
+
+    with tqdm(total=100, desc=f"export {args.format}", unit="%", disable=None, leave=False,
+              bar_format="{desc}: {percentage:3.0f}%|{bar}| {postfix}") as bar:
+        def progress(step: str, fraction: float) -> None:
+            bar.n = round(100 * fraction)
+            bar.set_postfix_str(step)
+
+        files = export_map(ws, args.site, args.version, args.format, Path(args.out).expanduser(),
+                           overwrite=args.force, labels=parse_labels(args.labels), max_faces=args.max_faces,
+                           max_points=args.max_points, progress=progress)
     for f in files:
         print(f)
     return 0
@@ -427,16 +436,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_process)
 
     p = sub.add_parser("export", parents=[common],
-                       help="write the fused map of SITE/VERSION as GLB, PLY, LAS/LAZ or E57, or its annotations as BCF")
+                       help="write the fused map of SITE/VERSION as GLB, PLY, LAS/LAZ, E57 or IFC, or its annotations as BCF")
     p.add_argument("site")
     p.add_argument("version")
-    p.add_argument("--format", choices=("glb", "ply", "las", "laz", "e57", "bcf"), required=True)
+    p.add_argument("--format", choices=("glb", "ply", "las", "laz", "e57", "ifc", "bcf"), required=True)
     p.add_argument("--bcf-version", choices=("2.1", "3.0"), default="2.1", help="BCF: the version written (default 2.1)")
     p.add_argument("--out", required=True, metavar="PATH",
                    help="the file to write (PLY: also PATH.points.ply; both: a PATH.json sidecar)")
     p.add_argument("--labels", metavar="LIST", help="only these labels, e.g. floor,wall (default: all)")
     p.add_argument("--max-faces", type=int, metavar="N", help="simplify the mesh to at most N faces (vertex "
-                   "clustering; for tools that cannot take the full map; default: the full mesh)")
+                   "clustering; for tools that cannot take the full map; default: the full mesh; IFC: the objects' "
+                   "triangles, 300000 by default)")
     p.add_argument("--max-points", type=int, metavar="N", help="LAS/LAZ/E57: decimate the point cloud to at most N "
                    "points (one per voxel; default: every point)")
     p.add_argument("--force", action="store_true", help="replace existing files")

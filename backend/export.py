@@ -10,6 +10,10 @@
   confidence as an extra dimension, in the map's own frame; ``max_points`` decimates it.
 - **E57** (:mod:`backend.e57_export`): the point cloud, one scan per label, and every posed frame
   as a pinhole image with its pose; ``max_points`` decimates the cloud.
+- **IFC 4** (:mod:`backend.ifc_export`): the floor slabs, walls and objects of the map
+  (:mod:`reconstruction.elements`) with property sets, in metres (an unscaled map is refused);
+  ``max_faces`` bounds the objects' triangles (:data:`backend.ifc_export.DEFAULT_IFC_FACES`
+  unless given).
 - **Sidecar** ``OUT.json`` (``map.glb.json``: one per export, never shared): the coordinate
   convention, units and the alignment's warnings, the label ids, the frames (image,
   intrinsics, camera-to-world pose in the exported frame) and the files written.
@@ -21,6 +25,7 @@ folder) any path outside it is refused.
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from datetime import datetime, timezone
 from importlib import metadata
 from pathlib import Path
@@ -29,16 +34,18 @@ import numpy as np
 
 from backend.errors import MapreviewError
 from backend.e57_export import CAMERA_AXES, PinholeImage, write_e57
+from backend.ifc_export import DEFAULT_IFC_FACES, IfcIds, element_guid, write_ifc
 from backend.las_export import CLASS_NAMES, write_las
 from backend.lod import decimate, simplify_mesh
 from backend.plyio import PlyMap, read_ply, write_ply
 from backend.workspace import Workspace
 from perception.labels import LABEL_COLORS, Label
 from reconstruction.align import Alignment
+from reconstruction.elements import ElementConfig, MapElements, map_elements
 from reconstruction.fusion import MAP_LABELS
 from reconstruction.sfm import camera_matrix
 
-FORMATS = ("glb", "ply", "las", "laz", "e57")
+FORMATS = ("glb", "ply", "las", "laz", "e57", "ifc")
 #: Z-up map frame -> glTF's Y-up frame (a rotation of -90 degrees about x).
 GLTF_FROM_MAP = np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]])
 
@@ -65,13 +72,14 @@ def parse_labels(text: str | None) -> set[Label] | None:
 
 def export_map(workspace: Workspace, site: str, version: str, fmt: str, out: Path, *, overwrite: bool = False,
                labels: set[Label] | None = None, root: Path | None = None, max_faces: int | None = None,
-               max_points: int | None = None) -> list[Path]:
+               max_points: int | None = None, progress: Callable[[str, float], None] | None = None) -> list[Path]:
     """Write the map of site/version to ``out`` (and its companions); returns the files written.
 
     ``max_faces``: simplify the mesh to at most that many faces (vertex clustering,
     :func:`simplified`) for tools that cannot take the full one; ``max_points``: decimate the
     point cloud of a LAS / LAZ / E57 export to at most that many points (one per voxel); else the
-    point cloud is kept whole.
+    point cloud is kept whole. ``progress(step, fraction)`` hears of each step (fraction 0..1 of
+    the export).
 
     Raises:
         MapreviewError: unknown format, no fused map, a file that exists (without ``overwrite``),
@@ -99,7 +107,7 @@ def export_map(workspace: Workspace, site: str, version: str, fmt: str, out: Pat
     store = workspace.store()
     with store.reader() as con:
         vid = store.require_version(con, site, version)
-        row = con.execute("SELECT mesh_path, cloud_path, voxel_m, summary FROM maps WHERE version_id = ?",
+        row = con.execute("SELECT mesh_path, cloud_path, voxel_m, summary, run_id FROM maps WHERE version_id = ?",
                           [vid]).fetchone()
         if row is None:
             raise MapreviewError(f"{site}/{version} has no fused map; run `mapreview process {site} {version}`")
@@ -108,14 +116,20 @@ def export_map(workspace: Workspace, site: str, version: str, fmt: str, out: Pat
         frames = con.execute("SELECT idx, image_path, cam_from_world, camera_model, camera_params, width, height "
                              "FROM frames WHERE version_id = ? AND registered ORDER BY idx", [vid]).fetchall()
     vdir = workspace.version_dir(site, version)
-    mesh, full_faces = None, int(json.loads(row[3]).get("faces", 0))
-    if fmt in ("glb", "ply"):  # the point formats never read the (larger) mesh
-        mesh = read_ply(vdir / row[0])
-        full_faces = 0 if mesh.faces is None else len(mesh.faces)
-        if max_faces is not None and full_faces > max_faces:
-            mesh = simplified(mesh, max_faces)
     alignment = Alignment.from_dict(json.loads(rec[0])) if rec else None
     metric = alignment is not None and alignment.metric
+    if fmt == "ifc" and not metric:
+        raise MapreviewError(f"{site}/{version} is unscaled (SfM units): an IFC model is in metres; process it "
+                             f"again with --camera-height M (the camera's height over the floor)")
+    tell = progress or (lambda step, fraction: None)
+    tell("reading the map", 0.0)
+    mesh, full_faces = None, int(json.loads(row[3]).get("faces", 0))
+    if fmt in ("glb", "ply", "ifc"):  # the point formats never read the (larger) mesh
+        mesh = read_ply(vdir / row[0])
+        full_faces = 0 if mesh.faces is None else len(mesh.faces)
+        if max_faces is not None and full_faces > max_faces and fmt != "ifc":
+            tell("simplifying the mesh", 0.2)
+            mesh = simplified(mesh, max_faces)
     units = "metres" if metric else "SfM units (unscaled)"
     keep = labels or set(MAP_LABELS)
     info = {"site": site, "version": version, "exported_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
@@ -127,7 +141,13 @@ def export_map(workspace: Workspace, site: str, version: str, fmt: str, out: Pat
             "warnings": alignment.warnings() if alignment else [], "voxel_m": row[2],
             "labels": {lab.name.lower(): int(lab) for lab in MAP_LABELS if lab in keep},
             "faces": full_faces if mesh is None or mesh.faces is None else len(mesh.faces), "faces_fused": full_faces}
-    if fmt == "glb":
+    tell(f"writing {fmt.upper()}", 0.3)
+    if fmt == "ifc":
+        info.update(_write_ifc(out, mesh, keep, IfcIds(site, version, int(row[4])), alignment, info, max_faces,
+                               lambda step, fraction: tell(step, 0.3 + 0.65 * fraction)))
+        frame_from_map = np.eye(3)
+        convention = "IFC: Z up, metres, right-handed, floor at z = 0 (the map's own frame; no georeference)"
+    elif fmt == "glb":
         _write_glb(out, mesh, keep, info)
         frame_from_map = GLTF_FROM_MAP
         convention = f"glTF: Y up, {units}, right-handed; the map's (x, y, z) with Z up is (x, z, -y) here"
@@ -168,7 +188,32 @@ def export_map(workspace: Workspace, site: str, version: str, fmt: str, out: Pat
     info["frames"] = [_frame_entry(f, frame_from_map) for f in frames]
     info["files"] = [p.name for p in targets]
     targets[-1].write_text(json.dumps(info, indent=1))
+    tell("done", 1.0)
     return targets
+
+
+def _write_ifc(out: Path, mesh: PlyMap, keep: set[Label], ids: IfcIds, alignment: Alignment, info: dict,
+               max_faces: int | None, progress: Callable[[str, float], None]) -> dict:
+    """The map's elements (those of the labels kept) as IFC; returns the sidecar's IFC entries."""
+    found = map_elements(mesh)
+    elements = MapElements([s for s in found.slabs if Label.FLOOR in keep], [w for w in found.walls if Label.WALL in keep],
+                           [o for o in found.obstacles if Label.OBSTACLE in keep],
+                           [o for o in found.other if Label.OTHER in keep], found.wall_vertices_unplaced,
+                           found.obstacle_faces_dropped)
+    if not elements.all():
+        raise MapreviewError(f"{out}: the map has no elements of the labels asked for ({', '.join(info['labels'])})")
+    site_properties = {"Site": ids.site, "Version": ids.version, "MapRun": ids.map_run, "Units": info["units"],
+                       "ScaleSource": str(alignment.scale_source), "UpSource": str(alignment.up_source),
+                       "Warnings": "; ".join(info["warnings"]) or "none", "Generator": info["generator"],
+                       "ExportedAt": info["exported_at"]}
+    written = write_ifc(out, elements, ids, site_properties, max_faces or DEFAULT_IFC_FACES, progress)
+    return {"ifc": written | {
+        "nominal": {"slab_thickness_m": ElementConfig().slab_thickness_m,
+                    "wall_thickness_m": ElementConfig().wall_thickness_m,
+                    "wall_height": "as seen (a low camera rarely sees a wall's top)"},
+        "wall_vertices_on_no_wall": found.wall_vertices_unplaced,
+        "obstacle_triangles_in_no_element": found.obstacle_faces_dropped,
+        "guids": {e.key: element_guid(ids, e.key) for e in elements.all()}}}
 
 
 def _world_from_cam(pose: list[float], frame_from_map: np.ndarray = np.eye(3)) -> np.ndarray:

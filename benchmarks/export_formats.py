@@ -2,8 +2,9 @@
 
     .venv/bin/python benchmarks/export_formats.py WORKSPACE SITE VERSION [--out DIR]
 
-Exports the version as GLB, PLY, LAS, LAZ and E57 (all labels, the full mesh and cloud) into a
-scratch folder and prints one JSON object: per format the seconds, the files and their bytes.
+Exports the version as GLB, PLY, LAS, LAZ, E57 and IFC (all labels, the full mesh and cloud;
+IFC: its default triangle budget) into a scratch folder and prints one JSON object: per format
+the seconds, the files and their bytes (IFC: also its elements per class).
 """
 
 from __future__ import annotations
@@ -38,6 +39,9 @@ def main() -> None:
             files = export_map(ws, args.site, args.version, fmt, out / f"{args.version}.{fmt}", overwrite=True)
             result[fmt] = {"seconds": round(time.perf_counter() - t0, 2),
                            "files": {f.name: f.stat().st_size for f in files}}
+            if fmt == "ifc":
+                ifc = json.loads(files[-1].read_text())["ifc"]
+                result[fmt] |= {k: ifc[k] for k in ("elements", "triangles", "triangles_fused")}
     print(json.dumps({"site": args.site, "version": args.version, "exports": result}, indent=1))
 
 

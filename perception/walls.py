@@ -26,7 +26,7 @@ import numpy as np
 
 @dataclass(frozen=True)
 class WallConfig:
-    """Settings of :func:`wall_points`. Lengths in metres."""
+    """Settings of :func:`wall_stretches`. Lengths in metres."""
 
     min_length_m: float = 1.5  #: a wall runs at least this far ...
     max_gap_m: float = 0.15  #: ... with no gap (seen from above) wider than this
@@ -43,14 +43,40 @@ class WallConfig:
     hypotheses: int = 300  #: RANSAC point pairs per line
     sample: int = 3000  #: points that score each hypothesis
     min_points: int = 50  #: a line with fewer points on it ends the search
+    #: Each plane is fitted again (least squares) to the points near it this many times: a plane
+    #: through two sampled points leans, and the points near a leaning plane lean with it.
+    refits: int = 3
 
 
-def wall_points(points: np.ndarray, cfg: WallConfig = WallConfig(), seed: int = 0,
-                normals: np.ndarray | None = None) -> np.ndarray:
-    """(N,) bool: which of the (N, 3) points (Z up, metres; NaN rows never) lie on a wall:
-    between the candidate heights, within ``tolerance_m`` of a vertical plane (facing along it,
-    when (N, 3) ``normals`` are given), in a stretch of it at least ``min_length_m`` long without
-    a gap wider than ``max_gap_m``, ``min_span_m`` high (and rising to ``min_top_m``)."""
+@dataclass
+class WallStretch:
+    """One stretch of a wall seen from above: a straight run along a vertical plane. Metres,
+    the points' frame (Z up)."""
+
+    normal: np.ndarray  #: (2,) unit normal of the plane in the floor plane (its sign is arbitrary)
+    offset: float  #: the plane is {p : p[:2] . normal = offset}
+    start: float  #: the run's extent along the line, the direction (-normal[1], normal[0])
+    end: float
+    points: np.ndarray  #: (K,) int64 indices of its points
+
+    @property
+    def direction(self) -> np.ndarray:
+        """(2,) unit vector along the wall."""
+        return np.array([-self.normal[1], self.normal[0]])
+
+    def endpoints(self) -> np.ndarray:
+        """(2, 2) the run's two ends on the plane, in the floor plane."""
+        base = self.normal * self.offset
+        return np.stack([base + self.start * self.direction, base + self.end * self.direction])
+
+
+def wall_stretches(points: np.ndarray, cfg: WallConfig = WallConfig(), seed: int = 0,
+                   normals: np.ndarray | None = None) -> list[WallStretch]:
+    """The walls among the (N, 3) points (Z up, metres; NaN rows never): runs between the
+    candidate heights, within ``tolerance_m`` of a vertical plane (facing along it, when (N, 3)
+    ``normals`` are given), at least ``min_length_m`` long without a gap wider than
+    ``max_gap_m``, ``min_span_m`` high (and rising to ``min_top_m``). Planes are found one
+    after the other (at most ``lines``), seeded, whatever the points' order."""
     z = points[:, 2]
     ok = np.isfinite(points).all(axis=1)
     if normals is not None:
@@ -58,7 +84,7 @@ def wall_points(points: np.ndarray, cfg: WallConfig = WallConfig(), seed: int = 
     with np.errstate(invalid="ignore"):
         cand = np.flatnonzero(ok & (z > cfg.min_height_m) & (z < cfg.max_height_m))
     cand = cand[np.lexsort(points[cand].T[::-1])]  # the points' order must not matter
-    out = np.zeros(len(points), bool)
+    out: list[WallStretch] = []
     xy = points[:, :2].astype(np.float64)
     rng = np.random.default_rng(seed)
     free = cand
@@ -77,6 +103,14 @@ def wall_points(points: np.ndarray, cfg: WallConfig = WallConfig(), seed: int = 
         best = int(np.argmax((np.abs(scored @ normal.T - offset) <= cfg.tolerance_m).sum(axis=0)))
         n, c = normal[best], offset[best]
         near = np.abs(xy[free] @ n - c) <= cfg.tolerance_m
+        for _ in range(cfg.refits):  # the plane through its points (least squares), not the two sampled
+            sel = free[near]
+            if normals is not None:
+                sel = sel[np.abs(normals[sel, :2] @ n) > cfg.facing]
+            if len(sel) < 2:
+                break
+            n, c = _line(xy[sel], n)
+            near = np.abs(xy[free] @ n - c) <= cfg.tolerance_m
         if near.sum() < cfg.min_points:
             break
         on = free[near]
@@ -94,7 +128,26 @@ def wall_points(points: np.ndarray, cfg: WallConfig = WallConfig(), seed: int = 
             top = z[run].max()
             if ts[last] - ts[first] >= cfg.min_length_m and top - z[run].min() >= cfg.min_span_m and \
                     (cfg.min_top_m is None or top >= cfg.min_top_m):
-                out[run] = True
+                rn, rc = _line(xy[run], n)  # each stretch its own plane (a map's pieces may not align)
+                along = xy[run] @ np.array([-rn[1], rn[0]])
+                out.append(WallStretch(rn, rc, float(along.min()), float(along.max()), run))
+    return out
+
+
+def _line(xy: np.ndarray, near: np.ndarray) -> tuple[np.ndarray, float]:
+    """The least-squares line through (K, 2) points: its unit normal (the sign of ``near``) and offset."""
+    centre = xy.mean(axis=0)
+    _, _, vt = np.linalg.svd(xy - centre, full_matrices=False)
+    n = vt[1] if vt[1] @ near >= 0 else -vt[1]
+    return n, float(n @ centre)
+
+
+def wall_points(points: np.ndarray, cfg: WallConfig = WallConfig(), seed: int = 0,
+                normals: np.ndarray | None = None) -> np.ndarray:
+    """(N,) bool: which of the (N, 3) points lie on one of their :func:`wall_stretches`."""
+    out = np.zeros(len(points), bool)
+    for stretch in wall_stretches(points, cfg, seed, normals):
+        out[stretch.points] = True
     return out
 
 

@@ -93,10 +93,11 @@ class Session:
             with self.selection_folder:
                 self.selection_md = gui.add_markdown("Click the map to see the frames that saw a point.")
             with gui.add_folder("Export", expand_by_default=False):
-                glb = gui.add_button("Download GLB", icon=viser.Icon.DOWNLOAD)
-                ply = gui.add_button("Download PLY", icon=viser.Icon.DOWNLOAD)
-                laz = gui.add_button("Download LAZ", icon=viser.Icon.DOWNLOAD)
-                gui.add_markdown("The current version, with the labels shown (LAZ: the classified point cloud).")
+                formats = {fmt: gui.add_button(f"Download {fmt.upper()}", icon=viser.Icon.DOWNLOAD)
+                           for fmt in ("glb", "ply", "laz", "las", "e57", "ifc")}
+                gui.add_markdown("The current version, with the labels shown. GLB, PLY: the mesh; LAZ, LAS: the "
+                                 "classified point cloud; E57: the cloud with the frames' images; IFC: floor slabs, "
+                                 "walls and objects as building elements.")
                 bcf = gui.add_button("Download BCF", icon=viser.Icon.DOWNLOAD)
                 gui.add_markdown("The current version's annotations, as BCF 2.1 topics.")
         with tabs.add_tab("Annotate", viser.Icon.PENCIL):
@@ -114,9 +115,8 @@ class Session:
             box.on_update(lambda _: self._draw_map())
         for h in (self.budget, self.cut):  # the comparison's points follow the map's cut and budget
             h.on_update(lambda _: (self._draw_map(), self.compare.draw_points()))
-        glb.on_click(lambda _: self.download("glb"))
-        ply.on_click(lambda _: self.download("ply"))
-        laz.on_click(lambda _: self.download("laz"))
+        for fmt, button in formats.items():
+            button.on_click(lambda _, f=fmt: self.download(f))
         bcf.on_click(lambda _: self.download_bcf())
         client.scene.on_click()(self._on_scene_click)
         self.open_version()
@@ -360,12 +360,20 @@ class Session:
         root.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryDirectory(dir=root) as tmp:
             out = Path(tmp) / f"{lm.view.site}-{lm.view.version}.{fmt}"
+            busy = self.client.add_notification(f"Exporting {fmt.upper()}", "reading the map", loading=True,
+                                                with_close_button=False)
+
+            def progress(step: str, fraction: float) -> None:
+                busy.body = f"{step} ({100 * fraction:.0f} %)"
+
             try:
                 files = export_map(self.viewer.workspace, lm.view.site, lm.view.version, fmt, out,
-                                   labels=self.shown_labels, root=root)
+                                   labels=self.shown_labels, root=root, progress=progress)
             except MapreviewError as exc:
                 self.notify("Export failed", str(exc), error=True)
                 return
+            finally:
+                busy.remove()
             if fmt == "glb":
                 name, content = out.name, out.read_bytes()
             else:

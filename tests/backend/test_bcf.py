@@ -150,3 +150,43 @@ def test_bad_bcf_is_refused_and_nothing_is_stored(tmp_path):
     assert len(list_annotations(ws, "site", "v1")) == 1
     with pytest.raises(MapreviewError, match="exists"):
         export_bcf(ws, "site", "v1", bad)
+
+
+@pytest.mark.parametrize("bcf_version", ["2.1", "3.0"])
+def test_a_drawing_around_an_object_selects_its_ifc_elements(demo_run, tmp_path, schemas, bcf_version):
+    """A polygon drawn on the floor around an object of the demo map: the topic's viewpoint
+    selects that object's and the floor slab's IFC elements, by the GUIDs the IFC export of the
+    same map gives them, and its header names the IFC project and storey."""
+    import ifcopenshell
+
+    from backend.export import export_map
+    from backend.ifc_export import IfcIds, element_guid, project_guid
+    from backend.mapview import load_map_view
+    from reconstruction.elements import map_elements
+
+    ws = Workspace(demo_run.workspace)
+    view = load_map_view(ws, "demo", "v1")
+    elements = map_elements(view.mesh)
+    box = next(e for e in elements.obstacles if e.z_max < 1.5)  # an object, not a wall's foot
+    lo, hi = box.outline.min(axis=0) - 0.1, box.outline.max(axis=0) + 0.1
+    ring = [[lo[0], lo[1], 0.0], [hi[0], lo[1], 0.0], [hi[0], hi[1], 0.0], [lo[0], hi[1], 0.0]]
+    drawn = Annotation(kind="polygon", points=ring, title="what is this?", author="ana")
+    out = export_bcf(ws, "demo", "v1", tmp_path / "v1.bcf", bcf_version=bcf_version, annotations=[drawn])
+    assert _validate(out, schemas, bcf_version) >= 4
+    with zipfile.ZipFile(out) as z:
+        visinfo = etree.fromstring(z.read(next(n for n in z.namelist() if n.endswith(".bcfv"))))
+        markup = etree.fromstring(z.read(next(n for n in z.namelist() if n.endswith("markup.bcf"))))
+    selected = {c.get("IfcGuid"): c.findtext("AuthoringToolId") for c in visinfo.iter("Component")}
+    ids = IfcIds("demo", "v1", view.map_run)
+    assert selected[element_guid(ids, box.key)] == box.key
+    assert selected[element_guid(ids, "slab-0")] == "slab-0"
+    assert all(element_guid(ids, key) == guid for guid, key in selected.items())
+    header = next(markup.iter("File"))
+    assert header.get("IfcProject") == project_guid("demo")
+    assert header.get("IfcSpatialStructureElement") == element_guid(ids, "storey")
+    ifc = tmp_path / "v1.ifc"
+    export_map(ws, "demo", "v1", "ifc", ifc)
+    model = ifcopenshell.open(str(ifc))
+    for guid, key in selected.items():
+        assert model.by_guid(guid).Name == key.replace("-", " ")
+    assert model.by_guid(header.get("IfcSpatialStructureElement")).is_a("IfcBuildingStorey")

@@ -121,7 +121,7 @@ def test_demo_end_to_end(demo_run, tmp_path):
 
 def test_an_unscaled_version_is_said_so_everywhere_and_not_compared(demo_run, tmp_path, capsys):
     """v2 made unscaled (as a hand-held drive's map is): status, the export's sidecar and the
-    viewer's map view say so, and comparing it is refused with the reason, stored as such."""
+    viewer's map view say so; comparing it and an IFC export are refused with the reason."""
     import shutil
 
     from backend.compare import load_comparison
@@ -144,6 +144,11 @@ def test_an_unscaled_version_is_said_so_everywhere_and_not_compared(demo_run, tm
                  "--max-faces", "1000"]) == 0
     sidecar = json.loads((tmp_path / "v2.ply.json").read_text())
     assert sidecar["units"] == "SfM units (unscaled)" and "unscaled" in sidecar["warnings"][0]
+    capsys.readouterr()
+    assert main(["--workspace", str(ws), "export", "demo", "v2", "--format", "ifc", "--out",
+                 str(tmp_path / "v2.ifc")]) == 2  # a building model is in metres
+    assert "error: demo/v2 is unscaled (SfM units): an IFC model is in metres" in capsys.readouterr().err
+    assert not (tmp_path / "v2.ifc").exists()
     view = load_map_view(Workspace(ws), "demo", "v2")
     assert not view.metric and load_map_view(Workspace(ws), "demo", "v1").metric
     assert main(["--workspace", str(ws), "compare", "demo", "v1", "v2", "--force"]) == 2

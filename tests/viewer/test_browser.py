@@ -169,7 +169,7 @@ def test_a_polyline_drawn_with_scene_clicks_persists(ui, ui_factory, viewer_ws):
     wait_for(lambda: len(other.session.annotate.annotations) == 2, 3.0, "the new annotation in the other browser")
 
 
-def test_glb_download_loads_in_trimesh(ui, tmp_path):
+def test_downloads_follow_the_label_filter_and_load_in_their_libraries(ui, tmp_path):
     ui.page.get_by_role("tab", name="Map").click()
     for name in ("show other", "show wall", "show obstacle"):  # the download follows the label filter
         ui.checkbox(name).click()
@@ -199,3 +199,19 @@ def test_glb_download_loads_in_trimesh(ui, tmp_path):
         las = laspy.read(io.BytesIO(z.read("demo-v1.laz")))
     assert las.header.point_count > 10_000 and set(np.unique(las.classification)) == {2}  # floor: ASPRS ground
     assert abs(np.median(las.z)) < 0.05  # Z up, the floor at z = 0
+    # The building model, the same filter: the floor slab alone, with its property set.
+    with ui.page.expect_download(timeout=120_000) as dl:
+        ui.button("Download IFC").click()
+    path = tmp_path / dl.value.suggested_filename
+    dl.value.save_as(path)
+    assert path.name == "demo-v1.ifc.zip"
+    import ifcopenshell
+    import ifcopenshell.util.element
+
+    with zipfile.ZipFile(path) as z:
+        assert sorted(z.namelist()) == ["demo-v1.ifc", "demo-v1.ifc.json"]
+        (tmp_path / "demo-v1.ifc").write_bytes(z.read("demo-v1.ifc"))
+    model = ifcopenshell.open(str(tmp_path / "demo-v1.ifc"))
+    assert len(model.by_type("IfcSlab")) >= 1 and not model.by_type("IfcWall")
+    assert not model.by_type("IfcBuildingElementProxy")
+    assert ifcopenshell.util.element.get_psets(model.by_type("IfcSlab")[0])["Mapreview_Map"]["Label"] == "floor"
