@@ -55,6 +55,7 @@ class ElementConfig:
     join_m: float = 0.3
     min_surface_faces: int = 100  #: an obstacle has at least this many triangles ...
     min_surface_size_m: float = 0.1  #: ... and is at least this large across
+    join_gap_m: float = 0.05  #: parts of an object this near each other are one object
 
 
 @dataclass
@@ -258,17 +259,21 @@ def _joined(walls: list[Wall], cfg: ElementConfig) -> list[Wall]:
 
 def _surfaces(mesh: PlyMap, faces: np.ndarray, kind: str, label: Label, cfg: ElementConfig
               ) -> tuple[list[Surface], int]:
-    """The connected pieces of ``faces`` (sharing vertices) large enough to be elements."""
+    """The pieces of ``faces`` large enough to be elements: triangles whose vertices lie within
+    ``join_gap_m`` of each other (26-connected cells of that size) are one piece, so a chair's
+    seat and its legs, which a fused mesh leaves apart, are one object."""
     if not len(faces):
         return [], 0
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
+    from scipy import ndimage
 
     used, inverse = np.unique(faces, return_inverse=True)
     local = inverse.reshape(-1, 3)
-    edges = np.r_[local[:, [0, 1]], local[:, [1, 2]]]
-    graph = coo_matrix((np.ones(len(edges), np.int8), (edges[:, 0], edges[:, 1])), shape=(len(used), len(used)))
-    _, comp = connected_components(graph, directed=False)
+    cell = np.floor(mesh.xyz[used] / cfg.join_gap_m).astype(np.int64)
+    cell -= cell.min(axis=0)
+    grid = np.zeros(cell.max(axis=0) + 1, bool)
+    grid[tuple(cell.T)] = True
+    pieces_grid, _ = ndimage.label(grid, structure=np.ones((3, 3, 3), bool))
+    comp = pieces_grid[tuple(cell.T)]
     face_comp = comp[local[:, 0]]
     order = np.argsort(face_comp, kind="stable")
     bounds = np.flatnonzero(np.diff(face_comp[order])) + 1

@@ -50,7 +50,7 @@ def test_the_ifc_holds_one_storey_in_metres_and_every_element_with_its_propertie
             "IfcBuildingElementProxy": elements.obstacles + elements.other}
     sidecar = json.loads(files[1].read_text())
     assert sidecar["ifc"]["elements"] == {cls: len(v) for cls, v in want.items()}
-    assert len(elements.walls) >= 5 and len(elements.obstacles) >= 20
+    assert len(elements.walls) >= 5
     for cls, expected in want.items():
         got = {e.GlobalId: e for e in f.by_type(cls)}
         assert set(got) == {element_guid(ids, e.key) for e in expected}, cls
@@ -117,3 +117,11 @@ def test_the_ifc_slab_lies_under_the_floor_and_the_objects_keep_their_triangles(
         xyz = np.array(m.Coordinates.CoordList)
         assert (xyz >= lo).all() and (xyz <= hi).all()
     assert {p.ObjectType for p in proxies} == {"obstacle", "other"}
+    # the demo's obstacles (8 in v1, 6 of them seen whole enough) stand inside an object's outline
+    s, R, t = change_truth(ws).gt_from_a
+    outlines = [Polygon([(s * R @ np.r_[xy, 0.0] + t)[:2] for xy in o.outline]).buffer(0.05)
+                for o in elements.obstacles]
+    inside = [name for name, spec in DEMO_LAYOUT.obstacles["v1"].items()
+              if any(o.contains(Point(spec[3].x, spec[3].y)) for o in outlines)]
+    assert len(inside) >= 6, inside
+    assert len(elements.obstacles) <= 3 * len(DEMO_LAYOUT.obstacles["v1"])  # objects, not fragments
