@@ -409,8 +409,10 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--matcher", choices=("auto", "sequential", "exhaustive"), default="auto")
 
     def perception_options(p: argparse.ArgumentParser) -> None:
-        p.add_argument("--segmentation", choices=("felzenszwalb", "sam-onnx"), default="felzenszwalb")
-        p.add_argument("--depth", choices=("geometric", "depth-anything-v2"), default="geometric")
+        p.add_argument("--segmentation", choices=("felzenszwalb", "sam-onnx", "ade20k"), default="felzenszwalb",
+                       help="ade20k: the shipped ADE20K network finds the floor (default felzenszwalb)")
+        p.add_argument("--depth", choices=("geometric", "depth-anything-v2", "fastdepth"), default="geometric",
+                       help="fastdepth: the shipped FastDepth network's metric depth (default geometric)")
         p.add_argument("--sam-encoder", metavar="ONNX", help="SAM-family image encoder (for --segmentation sam-onnx)")
         p.add_argument("--sam-decoder", metavar="ONNX", help="SAM-family prompt decoder (for --segmentation sam-onnx)")
         p.add_argument("--depth-model", default="depth-anything-v2-small", metavar="ONNX",

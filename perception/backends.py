@@ -14,8 +14,11 @@ from perception.segmentation import FelzenszwalbSegmenter, Segmenter
 class BackendConfig:
     """Which backends perception uses, and their model files (paths or known model names)."""
 
-    segmentation: Literal["felzenszwalb", "sam-onnx"] = "felzenszwalb"
-    depth: Literal["geometric", "depth-anything-v2"] = "geometric"
+    #: ``ade20k``: the shipped ADE20K network's classes (:mod:`perception.semantic`) find the
+    #: floor (:mod:`perception.semantic_floor`); the partition stays Felzenszwalb's.
+    segmentation: Literal["felzenszwalb", "sam-onnx", "ade20k"] = "felzenszwalb"
+    #: ``fastdepth``: the shipped FastDepth network (metric, coarse).
+    depth: Literal["geometric", "depth-anything-v2", "fastdepth"] = "geometric"
     sam_encoder: str | None = None
     sam_decoder: str | None = None
     depth_model: str = "depth-anything-v2-small"
@@ -23,7 +26,7 @@ class BackendConfig:
 
 def load_segmenter(cfg: BackendConfig) -> Segmenter:
     """The segmentation backend ``cfg.segmentation``."""
-    if cfg.segmentation == "felzenszwalb":
+    if cfg.segmentation in ("felzenszwalb", "ade20k"):
         return FelzenszwalbSegmenter()
     if cfg.segmentation == "sam-onnx":
         if not (cfg.sam_encoder and cfg.sam_decoder):
@@ -32,7 +35,17 @@ def load_segmenter(cfg: BackendConfig) -> Segmenter:
         from perception.onnx_backends import SamAutomaticMaskGenerator
 
         return SamAutomaticMaskGenerator(cfg.sam_encoder, cfg.sam_decoder)
-    raise PerceptionError(f"unknown segmentation backend {cfg.segmentation!r} (felzenszwalb, sam-onnx)")
+    raise PerceptionError(f"unknown segmentation backend {cfg.segmentation!r} (felzenszwalb, sam-onnx, ade20k)")
+
+
+def load_semantics(cfg: BackendConfig):
+    """The semantic network of ``cfg.segmentation`` (:class:`perception.semantic.Ade20kSegmenter`),
+    or None for the backends without classes."""
+    if cfg.segmentation != "ade20k":
+        return None
+    from perception.semantic import Ade20kSegmenter
+
+    return Ade20kSegmenter()
 
 
 def load_depth(cfg: BackendConfig) -> DepthBackend:
@@ -43,4 +56,8 @@ def load_depth(cfg: BackendConfig) -> DepthBackend:
         from perception.onnx_backends import DepthAnythingV2
 
         return DepthAnythingV2(cfg.depth_model)
-    raise PerceptionError(f"unknown depth backend {cfg.depth!r} (geometric, depth-anything-v2)")
+    if cfg.depth == "fastdepth":
+        from perception.semantic import FastDepth
+
+        return FastDepth()
+    raise PerceptionError(f"unknown depth backend {cfg.depth!r} (geometric, depth-anything-v2, fastdepth)")

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field, replace
 import cv2
 import numpy as np
 
-from perception.backends import BackendConfig, load_depth, load_segmenter
+from perception.backends import BackendConfig, load_depth, load_segmenter, load_semantics
 from perception.depth import Depth, DepthBackend, SceneHint
 from perception.floor import Floor, FloorConfig, detect_floor
 from perception.image import PerceptionError, check_rgb, resize_to_width
@@ -31,6 +31,8 @@ from perception.obstacles import (
     standing_in_path,
 )
 from perception.segmentation import Segmenter
+from perception.semantic import FLOOR_CLASSES, Semantics
+from perception.semantic_floor import SemanticFloorConfig, semantic_floor
 from perception.vanishing import (
     PYRAMID_SCALES,
     EdgeVp,
@@ -55,6 +57,10 @@ class PerceptionConfig:
     edge_vp: EdgeVpConfig = EdgeVpConfig()
     pyramid: PyramidConfig = PyramidConfig()
     floor: FloorConfig = FloorConfig()
+    #: The floor from a semantic network's classes (``backends.segmentation == "ade20k"``).
+    semantic_floor: SemanticFloorConfig = SemanticFloorConfig()
+    #: Its classes as the mean of the image's and its mirror image's.
+    semantic_flip: bool = True
     obstacles: ObstacleConfig = ObstacleConfig()
     #: A forward VP farther than this many image widths from the centre gives no horizon (a
     #: lateral VP's row is unreliable); the horizon is then ``default_horizon`` × height.
@@ -109,6 +115,7 @@ class Perceiver:
         self.cfg = cfg
         self.segmenter = segmenter or load_segmenter(cfg.backends)
         self.depth = depth or load_depth(cfg.backends)
+        self.semantic = load_semantics(cfg.backends)
 
     def __call__(self, image: np.ndarray, hint: SceneHint | None = None, what: str = "image") -> Perception:
         """Perceive one (H, W, 3) uint8 RGB image.
@@ -148,6 +155,9 @@ class Perceiver:
         # pyramid's, whose lines need only the image), so one frame uses both cores.
         with ThreadPoolExecutor(1, thread_name_prefix="segmentation") as background:
             segmenting = background.submit(self.segmenter.segment, small) if cfg.overlap else None
+            classes = None
+            if self.semantic is not None:
+                classes = background.submit(self.semantic.semantics, edge_img, cfg.semantic_flip)
             edge = edge_vp(grey, focal / to_small if focal else None, cfg.edge_vp)
             # Every horizontal VP lies on the horizon: the best-supported one near the image gives
             # it (a VP far to the side has an unreliable row).
@@ -174,10 +184,16 @@ class Perceiver:
             lap("depth")
             segments = segmenting.result() if segmenting else self.segmenter.segment(small)
             lap("segmentation")
+            semantics: Semantics | None = classes.result() if classes is not None else None
+            lap("semantics")
         evidence = None
         if hint.floor_evidence is not None:
             evidence = cv2.resize(hint.floor_evidence.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA)
-        floor = detect_floor(small, segments, depth.depth, horizon, cfg.floor, evidence)
+        if semantics is not None:
+            floor = semantic_floor(small, semantics.share(FLOOR_CLASSES, (h, w)), segments, cfg.semantic_floor,
+                                   evidence)
+        else:
+            floor = detect_floor(small, segments, depth.depth, horizon, cfg.floor, evidence)
         lap("floor")
         if self.depth.uses_floor:
             scene.floor = floor.mask

@@ -110,13 +110,19 @@ class Ade20kSegmenter:
         self.session = shipped_session("ade20k")
         self.input = self.session.get_inputs()[0].name
 
-    def semantics(self, rgb: np.ndarray) -> Semantics:
-        """Class probabilities of the (H, W, 3) uint8 RGB image."""
-        x = cv2.resize(rgb, (self.size, self.size), interpolation=cv2.INTER_AREA)[None]
-        logits = self.session.run(["logits"], {self.input: np.ascontiguousarray(x, np.uint8)})[0][0]  # (C, h, w)
-        z = logits - logits.max(axis=0, keepdims=True)
-        e = np.exp(z)
-        return Semantics(np.ascontiguousarray((e / e.sum(axis=0, keepdims=True)).transpose(1, 2, 0), np.float32))
+    def semantics(self, rgb: np.ndarray, flip: bool = False) -> Semantics:
+        """Class probabilities of the (H, W, 3) uint8 RGB image; ``flip``: the mean of the
+        image's and its mirror image's (twice the time, steadier)."""
+        x = cv2.resize(rgb, (self.size, self.size), interpolation=cv2.INTER_AREA)
+        batch = [x, x[:, ::-1]] if flip else [x]
+        probs = []
+        for i, img in enumerate(batch):
+            logits = self.session.run(["logits"], {self.input: np.ascontiguousarray(img[None], np.uint8)})[0][0]
+            z = logits - logits.max(axis=0, keepdims=True)
+            e = np.exp(z)
+            p = (e / e.sum(axis=0, keepdims=True)).transpose(1, 2, 0)  # (h, w, C)
+            probs.append(p[:, ::-1] if i else p)
+        return Semantics(np.ascontiguousarray(np.mean(probs, axis=0), np.float32))
 
 
 class FastDepth:
