@@ -49,6 +49,13 @@ class ElementConfig:
     #: A stretch within this of a larger wall's plane, at most ``merge_deg`` off it and lying
     #: mostly beside it, is another layer of the same wall (a fused surface is a few cm thick).
     merge_m: float = 0.25
+    #: Cameras do not see through walls: a stretch with more than ``max_behind`` as many map
+    #: vertices (``behind_heights_m`` high) as its own in the band ``behind_m`` behind it is a surface in front
+    #: of another (an object's side, stereo's smear between an object and the wall behind it).
+    #: The band starts past a partition's thickness, so a wall seen from both sides stays two walls.
+    behind_m: tuple[float, float] = (0.25, 0.75)
+    max_behind: float = 0.2
+    behind_heights_m: tuple[float, float] = (0.3, 2.0)
     merge_deg: float = 10.0
     #: Two walls at least 45 degrees apart whose ends lie this near where their planes cross meet
     #: there (a corner: the RANSAC gives the corner's points to one of them).
@@ -186,6 +193,10 @@ def _walls(mesh: PlyMap, cfg: ElementConfig) -> tuple[list[Wall], int]:
         return [], 0
     pts, normals = mesh.xyz[wall].astype(np.float64), mesh.normals[wall].astype(np.float64)
     stretches = wall_stretches(pts, cfg.walls, normals=normals)
+    stride = 4  # every 4th vertex tells what lies behind a wall
+    z_all = mesh.xyz[::stride, 2]
+    low, high = cfg.behind_heights_m
+    behind_xy = mesh.xyz[::stride, :2][(z_all > low) & (z_all < high)].astype(np.float64)
     placed = np.zeros(len(wall), bool)
     walls = []
     for s in stretches:
@@ -196,9 +207,15 @@ def _walls(mesh: PlyMap, cfg: ElementConfig) -> tuple[list[Wall], int]:
         cells = (int(along.max()) + 1) * (int(up.max()) + 1)
         if len(np.unique(along * (up.max() + 1) + up)) < cfg.min_face_cover * cells:
             continue
-        placed[s.points] = True
         facing = float(np.mean(normals[s.points, :2] @ s.normal))  # the seen face points to the cameras
         inward = -s.normal if facing >= 0 else s.normal
+        depth_behind = behind_xy @ inward - (s.normal * s.offset) @ inward
+        along_behind = behind_xy @ s.direction
+        hidden = ((depth_behind > cfg.behind_m[0]) & (depth_behind < cfg.behind_m[1]) &
+                  (along_behind > s.start) & (along_behind < s.end)).sum() * stride
+        if hidden > cfg.max_behind * len(s.points):
+            continue
+        placed[s.points] = True
         start, end = s.endpoints()
         conf = float(mesh.confidence[wall[s.points]].mean())
         walls.append(Wall("", Label.WALL, conf, len(s.points), np.zeros((0, 2)), 0.0, top, start=start, end=end, inward=inward,

@@ -169,16 +169,28 @@ def test_a_polyline_drawn_with_scene_clicks_persists(ui, ui_factory, viewer_ws):
     wait_for(lambda: len(other.session.annotate.annotations) == 2, 3.0, "the new annotation in the other browser")
 
 
+def _download(ui, tmp_path, fmt: str) -> Path:
+    """Click the Export folder's *Download FMT* and save what the browser receives."""
+    with ui.page.expect_download(timeout=120_000) as dl:
+        ui.button(f"Download {fmt}").click()
+    path = tmp_path / dl.value.suggested_filename
+    dl.value.save_as(path)
+    return path
+
+
+def _unzipped(path: Path, names: list[str]) -> dict[str, bytes]:
+    with zipfile.ZipFile(path) as z:
+        assert sorted(z.namelist()) == names
+        return {n: z.read(n) for n in names}
+
+
 def test_downloads_follow_the_label_filter_and_load_in_their_libraries(ui, tmp_path):
     ui.page.get_by_role("tab", name="Map").click()
     for name in ("show other", "show wall", "show obstacle"):  # the download follows the label filter
         ui.checkbox(name).click()
     wait_for(lambda: ui.session.shown_labels == {Label.FLOOR}, 10, "the floor-only filter")
     ui.page.get_by_text("Export", exact=True).click()
-    with ui.page.expect_download(timeout=60_000) as dl:
-        ui.button("Download GLB").click()
-    path = tmp_path / dl.value.suggested_filename
-    dl.value.save_as(path)
+    path = _download(ui, tmp_path, "GLB")
     assert path.name == "demo-v1.glb"
     scene = trimesh.load(path)
     assert set(scene.graph.nodes_geometry) == {"floor"}
@@ -187,30 +199,20 @@ def test_downloads_follow_the_label_filter_and_load_in_their_libraries(ui, tmp_p
     assert abs(np.median(floor[:, 1])) < 0.05 and np.percentile(np.abs(floor[:, 1]), 90) < 0.1
     assert np.ptp(floor[:, 0]) > 2 and np.ptp(floor[:, 2]) > 5
     # The classified point cloud, the same filter: a zip of the LAZ and its sidecar.
-    with ui.page.expect_download(timeout=60_000) as dl:
-        ui.button("Download LAZ").click()
-    path = tmp_path / dl.value.suggested_filename
-    dl.value.save_as(path)
+    path = _download(ui, tmp_path, "LAZ")
     assert path.name == "demo-v1.laz.zip"
     import laspy
 
-    with zipfile.ZipFile(path) as z:
-        assert sorted(z.namelist()) == ["demo-v1.laz", "demo-v1.laz.json"]
-        las = laspy.read(io.BytesIO(z.read("demo-v1.laz")))
+    las = laspy.read(io.BytesIO(_unzipped(path, ["demo-v1.laz", "demo-v1.laz.json"])["demo-v1.laz"]))
     assert las.header.point_count > 10_000 and set(np.unique(las.classification)) == {2}  # floor: ASPRS ground
     assert abs(np.median(las.z)) < 0.05  # Z up, the floor at z = 0
     # The building model, the same filter: the floor slab alone, with its property set.
-    with ui.page.expect_download(timeout=120_000) as dl:
-        ui.button("Download IFC").click()
-    path = tmp_path / dl.value.suggested_filename
-    dl.value.save_as(path)
+    path = _download(ui, tmp_path, "IFC")
     assert path.name == "demo-v1.ifc.zip"
     import ifcopenshell
     import ifcopenshell.util.element
 
-    with zipfile.ZipFile(path) as z:
-        assert sorted(z.namelist()) == ["demo-v1.ifc", "demo-v1.ifc.json"]
-        (tmp_path / "demo-v1.ifc").write_bytes(z.read("demo-v1.ifc"))
+    (tmp_path / "demo-v1.ifc").write_bytes(_unzipped(path, ["demo-v1.ifc", "demo-v1.ifc.json"])["demo-v1.ifc"])
     model = ifcopenshell.open(str(tmp_path / "demo-v1.ifc"))
     assert len(model.by_type("IfcSlab")) >= 1 and not model.by_type("IfcWall")
     assert not model.by_type("IfcBuildingElementProxy")
