@@ -224,13 +224,17 @@ def cmd_frames(args: argparse.Namespace) -> int:
 def _perception_config(args: argparse.Namespace):
     from dataclasses import replace
 
-    from perception.backends import BackendConfig
-    from perception.pipeline import PerceptionConfig
+    from perception.presets import preset
     from perception.training import load_boundaries
 
-    cfg = PerceptionConfig(backends=BackendConfig(
-        segmentation=args.segmentation, depth=args.depth, sam_encoder=args.sam_encoder, sam_decoder=args.sam_decoder,
-        depth_model=args.depth_model))
+    cfg = preset(args.preset)
+    backends = replace(cfg.backends, sam_encoder=args.sam_encoder, sam_decoder=args.sam_decoder,
+                       depth_model=args.depth_model)
+    if args.segmentation:  # a backend named overrides the preset's
+        backends = replace(backends, segmentation=args.segmentation)
+    if args.depth:
+        backends = replace(backends, depth=args.depth)
+    cfg = replace(cfg, backends=backends)
     if args.boundaries:
         gap, dispersion = load_boundaries(Path(args.boundaries))
         cfg = replace(cfg, obstacles=replace(cfg.obstacles, gap=gap, dispersion=dispersion))
@@ -274,6 +278,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
                 bar.total = total
                 bar.update(done - bar.n)
             result = run(dataset, _perception_config(args), stride=args.stride, limit=args.limit, progress=progress)
+        result["preset"] = args.preset
+        print(f"preset: {args.preset}")
         print(fmt(result))
         if args.json:
             Path(args.json).write_text(json.dumps(result, indent=1))
@@ -409,10 +415,13 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--matcher", choices=("auto", "sequential", "exhaustive"), default="auto")
 
     def perception_options(p: argparse.ArgumentParser) -> None:
-        p.add_argument("--segmentation", choices=("felzenszwalb", "sam-onnx", "ade20k"), default="felzenszwalb",
-                       help="ade20k: the shipped ADE20K network finds the floor (default felzenszwalb)")
-        p.add_argument("--depth", choices=("geometric", "depth-anything-v2", "fastdepth"), default="geometric",
-                       help="fastdepth: the shipped FastDepth network's metric depth (default geometric)")
+        p.add_argument("--preset", choices=("classical", "paper", "learned"), default="classical",
+                       help="perception settings by name, stored with the run: classical (no weights, the default), "
+                            "paper (the paper's rules where ours differ), learned (the shipped networks)")
+        p.add_argument("--segmentation", choices=("felzenszwalb", "sam-onnx", "ade20k"),
+                       help="overrides the preset's; ade20k: the shipped ADE20K network finds the floor")
+        p.add_argument("--depth", choices=("geometric", "depth-anything-v2", "fastdepth"),
+                       help="overrides the preset's; fastdepth: the shipped FastDepth network's metric depth")
         p.add_argument("--sam-encoder", metavar="ONNX", help="SAM-family image encoder (for --segmentation sam-onnx)")
         p.add_argument("--sam-decoder", metavar="ONNX", help="SAM-family prompt decoder (for --segmentation sam-onnx)")
         p.add_argument("--depth-model", default="depth-anything-v2-small", metavar="ONNX",

@@ -51,6 +51,8 @@ from perception.vanishing import (
 class PerceptionConfig:
     """Backends, working sizes and every module's settings."""
 
+    #: The preset these settings came from (:mod:`perception.presets`), stored with each run.
+    preset: str = "classical"
     backends: BackendConfig = BackendConfig()
     edge_width: int = 640
     analysis_width: int = 320
