@@ -244,9 +244,7 @@ class Perceiver:
         verdicts = Verdicts(gap_x, g, disp_x, dsp, d_verdict, fuse(g, dsp, d_verdict), in_path, n_cand, median,
                             None if gap_boundary is oc.gap else gap_boundary.threshold,
                             depth_rule((h, w), oc, unit, points, floor_points))
-        # With a semantic network, what is not floor or an obstacle in the path is its wall or
-        # ceiling where it says so (the map's labels vote with them).
-        labels = np.full((h, w), Label.OTHER, np.uint8) if semantics is None else semantics.structure((h, w))
+        labels = np.full((h, w), Label.OTHER, np.uint8)
         labels[floor.mask] = Label.FLOOR
         for o in in_path:
             labels[floor.masks == o["segment"]] = Label.OBSTACLE

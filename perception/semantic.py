@@ -36,9 +36,9 @@ ADE20K_CLASSES = ("other", "wall", "building", "sky", "floor", "tree", "ceiling"
                   "field", "armchair")
 #: What a robot drives on: the floor and what lies flat on it.
 FLOOR_CLASSES = ("floor", "rug", "road", "sidewalk", "earth", "field")
-#: The building's walls and what is part of them (not an obstacle standing on the floor).
-WALL_CLASSES = ("wall", "building", "windowpane", "door", "house", "mirror", "curtain", "painting")
-CEILING_CLASSES = ("ceiling", "sky")
+#: The building itself (not an obstacle standing on the floor).
+STRUCTURE_CLASSES = ("wall", "building", "ceiling", "windowpane", "door", "sky", "house", "mirror", "curtain",
+                     "painting")
 
 
 @dataclass(frozen=True)
@@ -93,16 +93,6 @@ class Semantics:
         idx = [ADE20K_CLASSES.index(c) for c in classes]
         p = self.prob[..., idx].sum(axis=2)
         return cv2.resize(p, (shape[1], shape[0]), interpolation=cv2.INTER_LINEAR).clip(0, 1)
-
-    def structure(self, shape: tuple[int, int]) -> np.ndarray:
-        """(H, W) uint8 :class:`perception.labels.Label`: WALL where the wall classes are more
-        likely than not, CEILING where the ceiling's are, else OTHER; at ``shape``."""
-        from perception.labels import Label
-
-        out = np.full(shape, Label.OTHER, np.uint8)
-        out[self.share(WALL_CLASSES, shape) > 0.5] = Label.WALL
-        out[self.share(CEILING_CLASSES, shape) > 0.5] = Label.CEILING
-        return out
 
     def argmax(self, shape: tuple[int, int]) -> np.ndarray:
         """(H, W) int: the most likely class per pixel, at ``shape`` (from probabilities resized

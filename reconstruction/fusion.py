@@ -293,8 +293,7 @@ def refine_labels(positions: np.ndarray, normals: np.ndarray, fused: LabelFusion
     a long vertical plane (:func:`perception.walls.wall_points`: a low camera rarely sees a wall's top); the
     ceiling faces down from above; anything else standing below ``obstacle_max_z_m`` is an
     obstacle (a picture on a wall is part of the wall). Walls take precedence, then the floor,
-    perception's wall votes (sideways surface where a semantic network said wall), the ceiling,
-    perception's obstacle votes, and what stands on the floor. Confidence: the final
+    the ceiling, perception's obstacle votes, and what stands on the floor. Confidence: the final
     label's share of the frames' votes, at least ``rule_confidence`` where a rule gave the label.
 
     Args:
@@ -334,14 +333,10 @@ def refine_labels(positions: np.ndarray, normals: np.ndarray, fused: LabelFusion
         wall |= side & wall_points(np.where(side[:, None], positions, np.nan), cfg.walls, normals=normals)
     perceived_obstacle = labels == Label.OBSTACLE
     perceived_floor = (labels == Label.FLOOR) & (np.abs(z) <= cfg.floor_vote_band_m)  # noisy far floor
-    # A semantic network's wall votes (the learned preset) make walls of sideways surface that
-    # stands lower than the wall rules need (a wall's foot, a wall seen only to 1 m).
-    perceived_wall = (labels == Label.WALL) & side
     labels[:] = Label.OTHER
     standing = (z > cfg.floor_band_m) & (z < cfg.obstacle_max_z_m) & ~ceiling
     for mask, lab in ((standing, Label.OBSTACLE), (perceived_obstacle, Label.OBSTACLE), (ceiling, Label.OTHER),
-                      (perceived_wall, Label.WALL), (perceived_floor, Label.FLOOR), (floor, Label.FLOOR),
-                      (wall, Label.WALL)):
+                      (perceived_floor, Label.FLOOR), (floor, Label.FLOOR), (wall, Label.WALL)):
         labels[mask] = lab  # later rules take precedence
         by_rule |= mask
     share = _vote_share(fused, labels)

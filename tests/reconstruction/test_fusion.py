@@ -187,27 +187,3 @@ def test_a_long_wall_seen_only_low_is_a_wall_and_boxes_stay_obstacles():
     without = _refined(parts, StructureConfig(walls=None))[1]
     assert np.mean(without == Label.WALL) < 0.02  # the height rule alone: "obstacle"
 
-
-
-def test_a_semantic_networks_wall_votes_make_a_low_short_wall_a_wall():
-    # A 1 m stretch of wall seen only to 0.8 m (too short and too low for either wall rule), and
-    # a box front beside it: with no votes both are "obstacle"; with a network's wall votes on
-    # the wall (the learned preset's per-frame labels) the wall is a wall and the box stays.
-    parts = [_grid((0, 3), (0, 2), (0, 0), (0, 0, 1)), _grid((0, 1), (2, 2), (0.04, 0.8), (0, -1, 0)),
-             _grid((2.0, 2.5), (1, 1), (0.04, 0.6), (0, -1, 0))]
-    floor, wall, box = _refined(parts)
-    assert np.all(wall == Label.OBSTACLE) and np.all(box == Label.OBSTACLE)
-    pos = np.vstack([p for p, _ in parts])
-    nrm = np.vstack([n for _, n in parts])
-    n = len(pos)
-    votes = np.zeros((n, len(MAP_LABELS)), np.float32)
-    is_wall = np.zeros(n, bool)
-    is_wall[len(parts[0][0]):len(parts[0][0]) + len(parts[1][0])] = True
-    votes[is_wall, MAP_LABELS.index(Label.WALL)] = 3.0
-    votes[~is_wall, MAP_LABELS.index(Label.OTHER)] = 3.0
-    fused = LabelFusion(np.where(is_wall, Label.WALL, Label.OTHER).astype(np.uint8), np.ones(n, np.float32),
-                        np.zeros(n + 1, np.int64), np.zeros(0, np.int32), votes)
-    labels = refine_labels(pos, nrm, fused).labels
-    assert np.all(labels[is_wall] == Label.WALL)
-    assert np.all(labels[len(pos) - len(parts[2][0]):] == Label.OBSTACLE)
-    assert np.all(labels[:len(parts[0][0])] == Label.FLOOR)
