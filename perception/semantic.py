@@ -36,9 +36,6 @@ ADE20K_CLASSES = ("other", "wall", "building", "sky", "floor", "tree", "ceiling"
                   "field", "armchair")
 #: What a robot drives on: the floor and what lies flat on it.
 FLOOR_CLASSES = ("floor", "rug", "road", "sidewalk", "earth", "field")
-#: The building itself (not an obstacle standing on the floor).
-STRUCTURE_CLASSES = ("wall", "building", "ceiling", "windowpane", "door", "sky", "house", "mirror", "curtain",
-                     "painting")
 
 
 @dataclass(frozen=True)
