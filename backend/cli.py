@@ -271,7 +271,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
         from backend import evaluate_perception as ep
 
-        run, fmt = {"floor": (ep.eval_floor, ep.format_floor), "vp": (ep.eval_vp, ep.format_vp),
+        run, fmt = {"floor": (ep.eval_floor, ep.format_floor), "freespace": (ep.eval_freespace, ep.format_freespace),
+                    "vp": (ep.eval_vp, ep.format_vp),
                     "obstacles": (ep.eval_obstacles, ep.format_obstacles)}[args.kind]
         with tqdm(desc=f"eval {args.kind}", unit="image", leave=False) as bar:
             def progress(done: int, total: int) -> None:
@@ -484,7 +485,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_frames)
 
     p = sub.add_parser("eval", parents=[common], help="measure a stage against ground truth")
-    p.add_argument("kind", choices=("poses", "floor", "vp", "obstacles", "fusion", "changes"))
+    p.add_argument("kind", choices=("poses", "floor", "freespace", "vp", "obstacles", "fusion", "changes"))
     p.add_argument("dataset", nargs="?", help="poses: a sequence folder (frame-N.color.*, frame-N.pose.txt, "
                                    "camera-intrinsics.txt); floor: images/ + masks/ [+ ignore_masks/]; vp: York Urban "
                                    "(ground_truth.json + images/); obstacles: a labelled image folder (labels.csv); "

@@ -100,6 +100,78 @@ def eval_floor(folder: Path, cfg: PerceptionConfig = PerceptionConfig(), *, stri
             "wall_seconds_per_image": (time.perf_counter() - t0) / len(per_image), "per_image": per_image}
 
 
+def free_run(floor: np.ndarray, ignore: np.ndarray | None = None, band: tuple[float, float] = (1 / 3, 2 / 3),
+             min_stop: float = 0.01) -> float:
+    """How far the floor runs free ahead: in the path's columns (the middle third), the share of
+    the image's rows from the bottom up to the first stretch that is not floor, the median over
+    those columns. 0..1. A stretch stops the run when it is at least ``min_stop`` of the image
+    high (a floor mask's outline often leaves its border rows unlabelled; the issue's measure
+    stops at the first pixel); ignored pixels neither stop it nor count as floor.
+
+    Args:
+        floor: (H, W) bool floor mask; ignore: (H, W) bool pixels not judged.
+    """
+    h, w = floor.shape
+    c0 = int(round(band[0] * w))
+    cols = slice(c0, max(int(round(band[1] * w)), c0 + 1))
+    free = floor[:, cols] if ignore is None else floor[:, cols] | ignore[:, cols]
+    blocked = (~free[::-1]).astype(np.int32)  # rows from the bottom up
+    k = max(1, int(round(min_stop * h)))
+    run = np.concatenate([np.zeros((1, blocked.shape[1]), np.int32), np.cumsum(blocked, axis=0)])
+    stops = (run[k:] - run[:-k]) == k  # a blocked stretch of k rows starts here
+    first = np.where(stops.any(axis=0), stops.argmax(axis=0), h)
+    return float(np.median(first) / h)
+
+
+def eval_freespace(folder: Path, cfg: PerceptionConfig = PerceptionConfig(), *, stride: int = 1,
+                   limit: int | None = None, progress=None, blocked_below: float = 0.5) -> dict:
+    """Free space in the driving path without hand labels, from any floor dataset's masks: per
+    image the predicted and the true :func:`free_run`; ``mean_abs_error`` of the two, and the F1
+    of "blocked in the lower half" (a free run under ``blocked_below``), overall and per scene
+    group."""
+    images = sorted(p for p in (folder / "images").glob("*") if p.suffix.lower() in IMAGE_SUFFIXES) \
+        if (folder / "images").is_dir() else []
+    if not images:
+        raise MapreviewError(f"{folder}: no images/ with .jpg/.png files (a floor dataset has images/, masks/)")
+    rows = []
+    for path, (h0, w0), r in perceive_all([(p, None) for p in _select(images, stride, limit)], cfg,
+                                          progress=progress):
+        truth, ignore = read_floor_truth(folder, path.stem, (h0, w0))
+        pred = cv2.resize(r.floor.mask.astype(np.uint8), (w0, h0), interpolation=cv2.INTER_NEAREST) > 0
+        rows.append({"image": path.name, "group": scene_group(path.stem), "predicted": free_run(pred, ignore),
+                     "true": free_run(truth, ignore)})
+
+    def f1(part: list[dict], below: float) -> tuple[float, int]:
+        said = np.array([x["predicted"] < below for x in part])
+        true = np.array([x["true"] < below for x in part])
+        tp, fp, fn = float((said & true).sum()), float((said & ~true).sum()), float((~said & true).sum())
+        return (2 * tp / (2 * tp + fp + fn) if tp + fp + fn else 1.0), int(true.sum())
+
+    def summary(part: list[dict]) -> dict:
+        score, blocked = f1(part, blocked_below)
+        return {"images": len(part), "mean_abs_error": float(np.mean([abs(x["predicted"] - x["true"]) for x in part])),
+                "blocked": blocked, "blocked_f1": score,
+                # where the floor ends below mid-image in every image, "blocked in the lower half" is
+                # always true: the lower quarter tells more
+                "blocked_lower_quarter": f1(part, blocked_below / 2)[1],
+                "blocked_lower_quarter_f1": f1(part, blocked_below / 2)[0]}
+
+    groups = defaultdict(list)
+    for row in rows:
+        groups[row["group"]].append(row)
+    return {"dataset": str(folder), **summary(rows), "blocked_below": blocked_below,
+            "per_group": {g: summary(v) for g, v in sorted(groups.items())}, "per_image": rows}
+
+
+def format_freespace(r: dict) -> str:
+    """:func:`eval_freespace`'s figures as a table, per group and overall."""
+    head = f"{'group':<28} {'images':>6} {'MAE':>6} {'blocked':>7} {'F1':>6} {'quarter':>7} {'F1':>6}"
+    def line(name, x):
+        return (f"{name:<28} {x['images']:>6} {x['mean_abs_error']:6.3f} {x['blocked']:>7} {x['blocked_f1']:6.3f} "
+                f"{x['blocked_lower_quarter']:>7} {x['blocked_lower_quarter_f1']:6.3f}")
+    return "\n".join([head] + [line(g, x) for g, x in r["per_group"].items()] + [line("all", r)])
+
+
 def scene_group(name: str) -> str:
     """The scene group of a floor dataset's image name: the name without its ``_fNNNNNN``."""
     return name.rsplit("_f", 1)[0]
