@@ -1,6 +1,6 @@
-"""Seconds per frame of the classical perception pipeline, per module, at 640×480, one process.
+"""Seconds per frame of the perception pipeline (a preset's), per module, at 640×480, one process.
 
-    .venv/bin/python benchmarks/perception_speed.py IMAGE_OR_FOLDER... [--frames 40] [--json PATH]
+    .venv/bin/python benchmarks/perception_speed.py IMAGE_OR_FOLDER... [--frames 40] [--preset classical] [--json PATH]
 
 Images are resized to 640 px wide (aspect kept) before timing, so only perception is timed
 (not decoding). OpenCV uses its default threads; the stage runs two such processes. The frames
@@ -19,15 +19,20 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from perception.pipeline import Perceiver, PerceptionConfig
+from dataclasses import replace
+
+from perception.pipeline import Perceiver
+from perception.presets import PRESETS, preset
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("inputs", type=Path, nargs="+")
     parser.add_argument("--frames", type=int, default=40)
+    parser.add_argument("--preset", choices=PRESETS, default="classical")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
+    cfg = preset(args.preset)
     files = []
     for p in args.inputs:
         if not p.is_dir():
@@ -43,13 +48,13 @@ def main() -> None:
     for f in files:
         img = cv2.cvtColor(cv2.imread(str(f)), cv2.COLOR_BGR2RGB)
         images.append(cv2.resize(img, (640, round(img.shape[0] * 640 / img.shape[1])), interpolation=cv2.INTER_AREA))
-    totals, _ = _time(Perceiver(), images)
-    sequential, per_module = _time(Perceiver(PerceptionConfig(overlap=False)), images)
-    result = {"machine": f"{os.cpu_count()} cores", "frames": len(images), "size": "640 wide",
+    totals, _ = _time(Perceiver(cfg), images)
+    sequential, per_module = _time(Perceiver(replace(cfg, overlap=False)), images)
+    result = {"machine": f"{os.cpu_count()} cores", "preset": args.preset, "frames": len(images), "size": "640 wide",
               "seconds_per_frame": float(np.mean(totals)), "p95_seconds": float(np.percentile(totals, 95)),
               "sequential_seconds_per_frame": float(np.mean(sequential)),
               "modules_ms": {k: 1000 * float(np.mean(v)) for k, v in per_module.items()}}
-    print(f"{len(images)} frames, 640 px wide, {os.cpu_count()} cores: {result['seconds_per_frame']:.3f} s/frame "
+    print(f"{args.preset}: {len(images)} frames, 640 px wide, {os.cpu_count()} cores: {result['seconds_per_frame']:.3f} s/frame "
           f"(p95 {result['p95_seconds']:.3f}); one module after the other "
           f"{result['sequential_seconds_per_frame']:.3f} s/frame:")
     for k, v in result["modules_ms"].items():
