@@ -5,9 +5,10 @@ evidence from the drive) against a labels.csv, per module and fused.
     .venv/bin/mapreview --workspace WS process demo v1
     .venv/bin/python benchmarks/drive_obstacles.py WS demo v1 /tmp/g48/v1/labels.csv
 
-Frame i of the version is row i of labels.csv (the drive's frames in order, as ingested with
-``--fps 0``). Also prints the floor F1 against ``frame-N.floor.png`` masks beside labels.csv
-when they are there (the demo drive's ground truth).
+Frames are matched to labels.csv's rows by their source file name (the ``image`` column), so a
+version ingested with a frame rate or with frames dropped is scored on the frames it has; it
+prints how many were scored. Also prints the floor F1 against ``frame-N.floor.png`` masks beside
+labels.csv when they are there (the demo drive's ground truth).
 """
 
 from __future__ import annotations
@@ -37,18 +38,21 @@ def main() -> None:
     store = ws.store()
     with store.reader() as con:
         vid = store.require_version(con, args.site, args.version)
-        rows = con.execute("SELECT frame_idx, module, verdict, artifact FROM detections WHERE version_id = ?",
-                           [vid]).fetchall()
-    verdicts: dict[int, dict[str, bool]] = {}
-    labels_png: dict[int, str] = {}
-    for i, module, verdict, artifact in rows:
-        verdicts.setdefault(i, {})[module] = verdict
+        rows = con.execute("SELECT d.frame_idx, d.module, d.verdict, d.artifact, f.source_name FROM detections d "
+                           "JOIN frames f ON f.version_id = d.version_id AND f.idx = d.frame_idx "
+                           "WHERE d.version_id = ?", [vid]).fetchall()
+    verdicts: dict[str, dict[str, bool]] = {}
+    labels_png: dict[str, str] = {}
+    for _, module, verdict, artifact, source in rows:
+        name = Path(source).name
+        verdicts.setdefault(name, {})[module] = verdict
         if module == "floor" and artifact:
-            labels_png[i] = artifact
-    truth_rows = list(csv.DictReader(args.labels.open()))
-    truth = np.array([r["obstacle"] == "1" for r in truth_rows])
-    keep = [i for i in range(len(truth)) if verdicts.get(i, {}).get("gap") is not None]
-    t = truth[keep]
+            labels_png[name] = artifact
+    truth_rows = [r for r in csv.DictReader(args.labels.open())]
+    scored = [r for r in truth_rows if verdicts.get(r["image"], {}).get("gap") is not None]
+    print(f"scored {len(scored)} of the {len(truth_rows)} labelled frames ({len(verdicts)} frames have verdicts)")
+    t = np.array([r["obstacle"] == "1" for r in scored])
+    keep = [r["image"] for r in scored]
     result = {"frames": len(keep), "per_module": {}}
     for name, f in COMBINATIONS.items():
         p = np.array([f(verdicts[i]["gap"], verdicts[i]["dispersion"], verdicts[i]["depth"]) for i in keep])
@@ -57,7 +61,7 @@ def main() -> None:
         print(f"{name:<18} P {s['precision']:.3f}  R {s['recall']:.3f}  acc {s['accuracy']:.3f}  F1 {s['f1']:.3f}")
     f1s = []
     for i in keep:
-        gt_path = args.labels.parent / truth_rows[i]["image"].replace(".color.png", ".floor.png")
+        gt_path = args.labels.parent / i.replace(".color.png", ".floor.png")
         if i in labels_png and gt_path.exists():
             gt = cv2.imread(str(gt_path), cv2.IMREAD_GRAYSCALE) > 0
             lab = cv2.imread(str(ws.version_dir(args.site, args.version) / labels_png[i]), cv2.IMREAD_UNCHANGED)

@@ -14,6 +14,7 @@ from drives import ingest_first_frames  # tests/support/drives.py
 from backend.cli import main
 from backend.perceive import PerceiveConfig, _key, horizon_row
 from backend.workspace import Workspace
+from perception.obstacles import fuse
 
 
 def _detections(ws, site="s", version="v1"):
@@ -48,7 +49,12 @@ def test_perceive_stage_stores_every_module_and_resumes(small_drive, tmp_path, c
     assert [r for r in rows if r[0] == 3] == [(3, "fused", None, None, '{"error": "marker from the killed run"}', None)]
     fused = {i: (verdict, json.loads(values), artifact) for i, m, verdict, _, values, artifact in rows if m == "fused"}
     vp = {i: json.loads(values) for i, m, _, _, values, _ in rows if m == "vp"}
-    assert fused[f][1]["modules"] == [fused[f][1]["modules"][0], fused[f][1]["modules"][1], fused[f][1]["modules"][2]]
+    # the fused row keeps the three module verdicts it fused: those stored in their own rows
+    verdict_of = {(i, m): v for i, m, v, *_ in rows}
+    for i, (verdict, values, _) in fused.items():
+        if i != 3:
+            assert values["modules"] == [verdict_of[(i, m)] for m in ("gap", "dispersion", "depth")]
+            assert verdict == fuse(*values["modules"])
     assert vp[f]["horizon_source"] == "hint"  # from the pose: the world is Z up
     depth = {i: json.loads(values) for i, m, _, _, values, _ in rows if m == "depth"}
     assert depth[f]["depth_source"] == "drive+geometric" and depth[f]["metric"]  # the depth stage's map
