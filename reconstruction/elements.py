@@ -163,7 +163,7 @@ def _slabs(mesh: PlyMap, cfg: ElementConfig) -> list[Slab]:
     found = []
     for contour in contours:
         poly = cv2.approxPolyDP(contour, cfg.outline_tolerance_m / cfg.grid_m, True)[:, 0, :].astype(np.float64)
-        # pixel corners -> world: a cell (i, j) spans [i, i + 1) * grid from origin
+        # the contour runs through cells; cell (i, j) is centred at origin + (i + 0.5, j + 0.5) grid
         outline = origin + (poly + 0.5) * cfg.grid_m
         area = _area(outline)
         if abs(area) < cfg.min_slab_area_m2 or len(outline) < 3:

@@ -167,7 +167,11 @@ def test_a_drawing_around_an_object_selects_its_ifc_elements(demo_run, tmp_path,
     ws = Workspace(demo_run.workspace)
     view = load_map_view(ws, "demo", "v1")
     elements = map_elements(view.mesh)
-    box = next(e for e in elements.obstacles if e.z_max < 1.5)  # an object, not a wall's foot
+    from shapely.geometry import Point, Polygon
+
+    floor = Polygon(elements.slabs[0].outline)
+    # an object standing on the seen floor (not a wall's foot, nor something beyond the floor's edge)
+    box = next(e for e in elements.obstacles if e.z_max < 1.5 and floor.contains(Point(e.outline.mean(axis=0))))
     lo, hi = box.outline.min(axis=0) - 0.1, box.outline.max(axis=0) + 0.1
     ring = [[lo[0], lo[1], 0.0], [hi[0], lo[1], 0.0], [hi[0], hi[1], 0.0], [lo[0], hi[1], 0.0]]
     drawn = Annotation(kind="polygon", points=ring, title="what is this?", author="ana")
