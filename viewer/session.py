@@ -8,6 +8,7 @@ other's layers or selections; only annotations are shared, through the store (:m
 from __future__ import annotations
 
 import io
+import json
 import tempfile
 import threading
 import time
@@ -37,6 +38,10 @@ from viewer.picking import MeshPicker
 if TYPE_CHECKING:
     from viewer.app import LoadedMap, Viewer
 
+#: The Export folder's budgets: what common BIM and mesh tools open without trouble (the demo's
+#: full mesh, 3.8 M faces, is a 115 MB GLB).
+EXPORT_FACES = 500_000
+EXPORT_POINTS = 5_000_000
 #: Frames listed with thumbnails for a clicked map point (the others are counted).
 MAX_SEEN_LISTED = 8
 
@@ -93,11 +98,19 @@ class Session:
             with self.selection_folder:
                 self.selection_md = gui.add_markdown("Click the map to see the frames that saw a point.")
             with gui.add_folder("Export", expand_by_default=False):
+                # Budgets that common BIM and mesh tools open (0: the whole map).
+                self.export_faces = gui.add_number("Face budget", initial_value=EXPORT_FACES, min=0, max=50_000_000,
+                                                   step=1000, hint="GLB, PLY: the map's mesh simplified to "
+                                                   "this many faces, then the labels shown kept; IFC: the objects' "
+                                                   "triangles (0: all)")
+                self.export_points = gui.add_number("Export points", initial_value=EXPORT_POINTS, min=0,
+                                                    max=100_000_000, step=1000, hint="LAZ, LAS, E57 (0: all)")
                 formats = {fmt: gui.add_button(f"Download {fmt.upper()}", icon=viser.Icon.DOWNLOAD)
                            for fmt in ("glb", "ply", "laz", "las", "e57", "ifc")}
                 gui.add_markdown("The current version, with the labels shown. GLB, PLY: the mesh; LAZ, LAS: the "
                                  "classified point cloud; E57: the cloud with the frames' images; IFC: floor slabs, "
                                  "walls and objects as building elements.")
+                self.export_md = gui.add_markdown("")
                 bcf = gui.add_button("Download BCF", icon=viser.Icon.DOWNLOAD)
                 gui.add_markdown("The current version's annotations, as BCF 2.1 topics.")
         with tabs.add_tab("Annotate", viser.Icon.PENCIL):
@@ -366,9 +379,12 @@ class Session:
             def progress(step: str, fraction: float) -> None:
                 busy.body = f"{step} ({100 * fraction:.0f} %)"
 
+            faces, points = int(self.export_faces.value or 0), int(self.export_points.value or 0)
             try:
                 files = export_map(self.viewer.workspace, lm.view.site, lm.view.version, fmt, out,
-                                   labels=self.shown_labels, root=root, progress=progress)
+                                   labels=self.shown_labels, root=root, progress=progress,
+                                   max_faces=faces if faces and fmt in ("glb", "ply", "ifc") else None,
+                                   max_points=points if points and fmt in ("las", "laz", "e57") else None)
             except MapreviewError as exc:
                 self.notify("Export failed", str(exc), error=True)
                 return
@@ -382,6 +398,15 @@ class Session:
                     for f in files:
                         z.write(f, f.name)
                 name, content = out.with_suffix(f".{fmt}.zip").name, buf.getvalue()
+            sidecar = json.loads(files[-1].read_text())
+            if "ifc" in sidecar:
+                held = (f"{sum(sidecar['ifc']['elements'].values())} elements, {sidecar['ifc']['triangles']:,} of "
+                        f"{sidecar['ifc']['triangles_fused']:,} object triangles")
+            elif "points" in sidecar:
+                held = f"{sidecar['points']:,} points"
+            else:
+                held = f"{sidecar['faces']:,} of {sidecar['faces_fused']:,} faces"
+            self.export_md.content = f"Last download: `{name}`, {len(content) / 1e6:.1f} MB, {held}."
         self.client.send_file_download(name, content, save_immediately=True)
 
     def download_bcf(self, version: str | None = None, annotations: list | None = None,

@@ -198,6 +198,19 @@ def test_downloads_follow_the_label_filter_and_load_in_their_libraries(ui, tmp_p
     # Y up, metres: the floor lies at y = 0 and spans metres of the corridor in x and z.
     assert abs(np.median(floor[:, 1])) < 0.05 and np.percentile(np.abs(floor[:, 1]), 90) < 0.1
     assert np.ptp(floor[:, 0]) > 2 and np.ptp(floor[:, 2]) > 5
+    faces = len(scene.geometry["floor"].faces)
+    assert faces <= 500_000  # the Export folder's default face budget
+    wait_for(lambda: "Last download: `demo-v1.glb`" in ui.session.export_md.content, 10, "the download's size")
+    # A smaller budget, a smaller file: the map simplified to at most 20 000 faces, its floor shown.
+    ui.fill("Face budget", "20000")
+    wait_for(lambda: ui.session.export_faces.value == 20000, 10, "the face budget")
+    (tmp_path / "small").mkdir()
+    small = _download(ui, tmp_path / "small", "GLB")
+    coarse = trimesh.load(small)
+    assert 1_000 <= len(coarse.geometry["floor"].faces) <= 20_000 < faces
+    assert small.stat().st_size < 0.5 * path.stat().st_size
+    assert f"{small.stat().st_size / 1e6:.1f} MB" in ui.session.export_md.content
+    ui.fill("Face budget", "500000")
     # The classified point cloud, the same filter: a zip of the LAZ and its sidecar.
     path = _download(ui, tmp_path, "LAZ")
     assert path.name == "demo-v1.laz.zip"
