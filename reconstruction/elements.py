@@ -56,6 +56,10 @@ class ElementConfig:
     behind_m: tuple[float, float] = (0.25, 0.75)
     max_behind: float = 0.2
     behind_heights_m: tuple[float, float] = (0.3, 2.0)
+    #: A stretch shorter than ``short_m`` is a wall only when seen to ``tall_m``: shorter, lower
+    #: planes are furniture's (desks and open shelves 1.2 m wide, steel frames 0.9 m, up to 1.8 m high).
+    short_m: float = 1.3
+    tall_m: float = 2.0
     merge_deg: float = 10.0
     #: Two walls at least 45 degrees apart whose ends lie this near where their planes cross meet
     #: there (a corner: the RANSAC gives the corner's points to one of them).
@@ -202,6 +206,8 @@ def _walls(mesh: PlyMap, cfg: ElementConfig) -> tuple[list[Wall], int]:
     for s in stretches:
         z = pts[s.points, 2]
         top = float(np.percentile(z, 99.5))  # the height it was seen to (not an outlier's)
+        if s.end - s.start < cfg.short_m and top < cfg.tall_m:
+            continue
         along = np.floor((pts[s.points, :2] @ s.direction - s.start) / cfg.face_cell_m).astype(np.int64)
         up = np.floor(np.clip(z, 0, top) / cfg.face_cell_m).astype(np.int64)
         cells = (int(along.max()) + 1) * (int(up.max()) + 1)
