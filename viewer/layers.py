@@ -48,8 +48,20 @@ def nice_length(extent_m: float) -> float:
     return float(base)
 
 
-def legend_html() -> str:
-    """The label colours as a small HTML legend."""
+def legend_html(mode: str = "label") -> str:
+    """A small HTML legend for colour mode ``mode`` (:data:`COLOR_MODES`): the label colours, the
+    confidence's grey scale with its numbers, or a note that the colours are the scan's own."""
+    if mode == "confidence":  # the ramp vertex_colors draws, with its numbers
+        values = np.linspace(0, 1, 11)
+        ramp = vertex_colors("confidence", np.zeros((11, 3), np.uint8), np.zeros(11, np.uint8), values)
+        stops = ", ".join(f"rgb({r},{g},{b}) {100 * v:.0f}%" for (r, g, b), v in zip(ramp.tolist(), values))
+        ticks = "".join(f'<span style="position:absolute;left:{100 * v:.0f}%;transform:translateX(-{100 * v:.0f}%)">'
+                        f'{v:g}</span>' for v in (0, 0.25, 0.5, 0.75, 1))
+        return ('<div style="font-size:0.8em">label confidence (the frames\' vote share)'
+                f'<div style="height:10px;margin-top:2px;background:linear-gradient(to right, {stops})"></div>'
+                f'<div style="position:relative;height:1.2em">{ticks}</div></div>')
+    if mode == "rgb":
+        return '<div style="font-size:0.8em">the scan\'s own colours</div>'
     items = "".join(
         f'<span style="display:inline-block;margin-right:10px"><span style="display:inline-block;width:11px;'
         f'height:11px;background:rgb{LABEL_COLORS[lab]};margin-right:4px"></span>{lab.name.lower()}</span>'

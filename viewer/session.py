@@ -92,7 +92,7 @@ class Session:
                                           initial_value=viewer.cut_height)
                 self.budget = gui.add_number("Point budget", initial_value=viewer.point_budget, min=1000,
                                              max=5_000_000, step=1000)
-                gui.add_html(legend_html())
+                self.legend = gui.add_html(legend_html(self.color.value))
                 self.info = gui.add_markdown("")
             self.selection_folder = gui.add_folder("Selection")
             with self.selection_folder:
@@ -123,7 +123,8 @@ class Session:
         self.version.on_update(lambda _: self.open_version())
         for name, box in self.layer_on.items():
             box.on_update(lambda _, n=name: self._set_visible(n))
-        self.color.on_update(lambda _: self._draw_map())
+        self.color.on_update(lambda _: (setattr(self.legend, "content", legend_html(self.color.value)),
+                                        self._draw_map()))
         for box in self.labels_on.values():
             box.on_update(lambda _: self._draw_map())
         for h in (self.budget, self.cut):  # the comparison's points follow the map's cut and budget

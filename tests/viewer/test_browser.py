@@ -49,6 +49,13 @@ def test_toggling_layers_changes_the_scene(ui):
     for name in ("mesh", "point cloud"):
         ui.checkbox(name).click()
     wait_for(lambda: ui.session.layer_on["mesh"].value, 5, "the mesh back on")
+    # The legend follows the colouring: a scale with its numbers for the confidence.
+    ui.choose("Colour by", "confidence")
+    wait_for(lambda: ui.page.get_by_text("label confidence", exact=False).count() == 1, 10, "the confidence scale")
+    assert ui.page.get_by_text("0.75", exact=True).count() == 1
+    assert ui.page.get_by_text("obstacle", exact=True).count() == 0  # no label legend
+    ui.choose("Colour by", "label")
+    wait_for(lambda: ui.page.get_by_text("obstacle", exact=True).count() >= 1, 10, "the label legend back")
 
 
 def _view_frustum(ui, idx):
