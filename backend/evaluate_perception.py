@@ -60,16 +60,21 @@ def _select(items: list, stride: int, limit: int | None) -> list:
     return items[::stride][:limit]
 
 
+def _floor_images(folder: Path, stride: int, limit: int | None) -> list[Path]:
+    """A floor dataset's images (``images/``, sorted), every ``stride``-th up to ``limit``."""
+    images = sorted(p for p in (folder / "images").glob("*") if p.suffix.lower() in IMAGE_SUFFIXES) \
+        if (folder / "images").is_dir() else []
+    if not images:
+        raise MapreviewError(f"{folder}: no images/ with .jpg/.png files (a floor dataset has images/, masks/)")
+    return _select(images, stride, limit)
+
+
 def eval_floor(folder: Path, cfg: PerceptionConfig = PerceptionConfig(), *, stride: int = 1,
                limit: int | None = None, progress=None) -> dict:
     """Floor pixel scores per image (at full resolution, ignore masks honoured), averaged per
     scene group (the name without its trailing ``_fNNNNNN``) and overall, with the pooled-pixel
     scores and the paper's fragmentation / max ratio / mask dispersion."""
-    images = sorted(p for p in (folder / "images").glob("*") if p.suffix.lower() in IMAGE_SUFFIXES) \
-        if (folder / "images").is_dir() else []
-    if not images:
-        raise MapreviewError(f"{folder}: no images/ with .jpg/.png files (a floor dataset has images/, masks/)")
-    images = _select(images, stride, limit)
+    images = _floor_images(folder, stride, limit)
     per_image, pooled = [], defaultdict(float)
     t0 = time.perf_counter()
     for path, (h0, w0), r in perceive_all([(p, None) for p in images], cfg, progress=progress):
@@ -129,12 +134,8 @@ def eval_freespace(folder: Path, cfg: PerceptionConfig = PerceptionConfig(), *, 
     image the predicted and the true :func:`free_run`; ``mean_abs_error`` of the two, and the F1
     of "blocked in the lower half" (a free run under ``blocked_below``), overall and per scene
     group."""
-    images = sorted(p for p in (folder / "images").glob("*") if p.suffix.lower() in IMAGE_SUFFIXES) \
-        if (folder / "images").is_dir() else []
-    if not images:
-        raise MapreviewError(f"{folder}: no images/ with .jpg/.png files (a floor dataset has images/, masks/)")
     rows = []
-    for path, (h0, w0), r in perceive_all([(p, None) for p in _select(images, stride, limit)], cfg,
+    for path, (h0, w0), r in perceive_all([(p, None) for p in _floor_images(folder, stride, limit)], cfg,
                                           progress=progress):
         truth, ignore = read_floor_truth(folder, path.stem, (h0, w0))
         pred = cv2.resize(r.floor.mask.astype(np.uint8), (w0, h0), interpolation=cv2.INTER_NEAREST) > 0
@@ -149,12 +150,12 @@ def eval_freespace(folder: Path, cfg: PerceptionConfig = PerceptionConfig(), *, 
 
     def summary(part: list[dict]) -> dict:
         score, blocked = f1(part, blocked_below)
+        # where the floor ends below mid-image in every image, "blocked in the lower half" is
+        # always true: the lower quarter tells more
+        quarter, blocked_quarter = f1(part, blocked_below / 2)
         return {"images": len(part), "mean_abs_error": float(np.mean([abs(x["predicted"] - x["true"]) for x in part])),
-                "blocked": blocked, "blocked_f1": score,
-                # where the floor ends below mid-image in every image, "blocked in the lower half" is
-                # always true: the lower quarter tells more
-                "blocked_lower_quarter": f1(part, blocked_below / 2)[1],
-                "blocked_lower_quarter_f1": f1(part, blocked_below / 2)[0]}
+                "blocked": blocked, "blocked_f1": score, "blocked_lower_quarter": blocked_quarter,
+                "blocked_lower_quarter_f1": quarter}
 
     groups = defaultdict(list)
     for row in rows:

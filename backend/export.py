@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable
+from dataclasses import replace
 from datetime import datetime, timezone
 from importlib import metadata
 from pathlib import Path
@@ -41,7 +42,7 @@ from backend.plyio import PlyMap, read_ply, write_ply
 from backend.workspace import Workspace
 from perception.labels import LABEL_COLORS, Label
 from reconstruction.align import Alignment
-from reconstruction.elements import ElementConfig, MapElements, map_elements
+from reconstruction.elements import ElementConfig, face_labels, map_elements
 from reconstruction.fusion import MAP_LABELS
 from reconstruction.sfm import camera_matrix
 
@@ -195,11 +196,12 @@ def export_map(workspace: Workspace, site: str, version: str, fmt: str, out: Pat
 def _write_ifc(out: Path, mesh: PlyMap, keep: set[Label], ids: IfcIds, alignment: Alignment, info: dict,
                max_faces: int | None, progress: Callable[[str, float], None]) -> dict:
     """The map's elements (those of the labels kept) as IFC; returns the sidecar's IFC entries."""
-    found = map_elements(mesh)
-    elements = MapElements([s for s in found.slabs if Label.FLOOR in keep], [w for w in found.walls if Label.WALL in keep],
-                           [o for o in found.obstacles if Label.OBSTACLE in keep],
-                           [o for o in found.other if Label.OTHER in keep], found.wall_vertices_unplaced,
-                           found.obstacle_faces_dropped)
+    cfg = ElementConfig()
+    found = map_elements(mesh, cfg)
+    elements = replace(found, slabs=found.slabs if Label.FLOOR in keep else [],
+                       walls=found.walls if Label.WALL in keep else [],
+                       obstacles=found.obstacles if Label.OBSTACLE in keep else [],
+                       other=found.other if Label.OTHER in keep else [])
     if not elements.all():
         raise MapreviewError(f"{out}: the map has no elements of the labels asked for ({', '.join(info['labels'])})")
     site_properties = {"Site": ids.site, "Version": ids.version, "MapRun": ids.map_run, "Units": info["units"],
@@ -208,8 +210,7 @@ def _write_ifc(out: Path, mesh: PlyMap, keep: set[Label], ids: IfcIds, alignment
                        "ExportedAt": info["exported_at"]}
     written = write_ifc(out, elements, ids, site_properties, max_faces or DEFAULT_IFC_FACES, progress)
     return {"ifc": written | {
-        "nominal": {"slab_thickness_m": ElementConfig().slab_thickness_m,
-                    "wall_thickness_m": ElementConfig().wall_thickness_m,
+        "nominal": {"slab_thickness_m": cfg.slab_thickness_m, "wall_thickness_m": cfg.wall_thickness_m,
                     "wall_height": "as seen (a low camera rarely sees a wall's top)"},
         "wall_vertices_on_no_wall": found.wall_vertices_unplaced,
         "obstacle_triangles_in_no_element": found.obstacle_faces_dropped,
@@ -277,8 +278,7 @@ def _write_glb(out: Path, mesh: PlyMap, keep: set[Label], info: dict) -> None:
 
     if mesh.faces is None or not len(mesh.faces):
         raise MapreviewError(f"{out}: the map has no faces to export")
-    lab = mesh.labels[mesh.faces]  # a face takes its vertices' majority label (else its first vertex's)
-    face_label = np.where(lab[:, 1] == lab[:, 2], lab[:, 1], lab[:, 0])
+    face_label = face_labels(mesh)  # its vertices' majority label
     scene = trimesh.Scene()
     xyz = mesh.xyz @ GLTF_FROM_MAP.T
     normals = mesh.normals @ GLTF_FROM_MAP.T

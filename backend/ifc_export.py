@@ -22,6 +22,7 @@ file written for the same map refers to the same elements (:mod:`backend.bcf`).
 from __future__ import annotations
 
 import uuid
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -107,11 +108,9 @@ def write_ifc(out: Path, elements: MapElements, ids: IfcIds, site_properties: di
     api.aggregate.assign_object(f, products=[site], relating_object=project)
     api.aggregate.assign_object(f, products=[building], relating_object=site)
     api.aggregate.assign_object(f, products=[storey], relating_object=building)
+    placement = None  # each placed in the one above it, all at the map's origin
     for spatial in (site, building, storey):
-        spatial.ObjectPlacement = _placement(f, None, np.eye(4))
-    site.ObjectPlacement.PlacementRelTo = None
-    building.ObjectPlacement.PlacementRelTo = site.ObjectPlacement
-    storey.ObjectPlacement.PlacementRelTo = building.ObjectPlacement
+        spatial.ObjectPlacement = placement = _placement(f, placement, np.eye(4))
     _pset(f, site, site_properties)
     writer = _Writer(f, body, axis, storey.ObjectPlacement)
     surfaces = [*elements.obstacles, *elements.other]
@@ -145,10 +144,7 @@ def write_ifc(out: Path, elements: MapElements, ids: IfcIds, site_properties: di
     if products:
         api.spatial.assign_container(f, products=products, relating_structure=storey)
     f.write(str(out))
-    counts: dict[str, int] = {}
-    for p in products:
-        counts[p.is_a()] = counts.get(p.is_a(), 0) + 1
-    return {"elements": counts, "triangles": written, "triangles_fused": fused, "project_guid": project.GlobalId,
+    return {"elements": dict(Counter(p.is_a() for p in products)), "triangles": written, "triangles_fused": fused, "project_guid": project.GlobalId,
             "storey_guid": storey.GlobalId}
 
 

@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 from skimage.measure import label
 
-from perception.floor_likelihood import LikelihoodConfig, floor_likelihood
+from perception.floor_likelihood import LikelihoodConfig, cie_lab, floor_likelihood
 from perception.segmentation import Segments
 
 #: Multi-view floor evidence beyond ± this says something (floor, or not floor); nearer 0 it is none.
@@ -117,9 +117,7 @@ def detect_floor(rgb: np.ndarray, segments: Segments, depth: np.ndarray | None,
         evidence: (H, W) multi-view floor evidence in -1..1 (see ``FloorConfig``), or None.
     """
     h, w = segments.labels.shape
-    lab = cv2.cvtColor(rgb, cv2.COLOR_RGB2LAB).astype(np.float32)
-    lab[..., 0] *= 100.0 / 255.0  # OpenCV's 8-bit Lab: L in 0..255, a/b offset by 128
-    lab[..., 1:] -= 128.0
+    lab = cie_lab(rgb)
     roi = x0, y0, x1, y1 = bottom_roi((h, w), cfg.roi_size)
     color = segments.mean(lab)
     seeds = _seeds(segments, color, roi, cfg)

@@ -40,6 +40,15 @@ class LikelihoodConfig:
     seed: int = 0
 
 
+def cie_lab(rgb: np.ndarray) -> np.ndarray:
+    """(H, W, 3) float32 CIE Lab of the (H, W, 3) uint8 RGB image: L in 0..100, a and b around 0
+    (OpenCV's 8-bit Lab has L in 0..255 and a, b offset by 128)."""
+    lab = cv2.cvtColor(rgb, cv2.COLOR_RGB2LAB).astype(np.float32)
+    lab[..., 0] *= 100.0 / 255.0
+    lab[..., 1:] -= 128.0
+    return lab
+
+
 def local_colour(lab: np.ndarray, window: int) -> np.ndarray:
     """(H, W, 6) float32: mean L, a, b and their standard deviations over a ``window`` square
     around each pixel of the (H, W, 3) CIE Lab image (L 0..100, a and b around 0)."""

@@ -81,7 +81,8 @@ class PerceptionConfig:
     max_forward_deg: float = 80.0
     #: RANSAC hypotheses per VP of the multi-scale pyramid's degraded images.
     pyramid_hypotheses: int = 200
-    #: Segment the image in a thread beside the edge VPs (the same result; one frame on two cores).
+    #: Segment the image (and find its classes) in a thread beside the edge VPs (the same result;
+    #: one frame on two cores).
     overlap: bool = True
     min_floor_for_depth_vp: float = 0.02
 
@@ -157,9 +158,8 @@ class Perceiver:
         # pyramid's, whose lines need only the image), so one frame uses both cores.
         with ThreadPoolExecutor(1, thread_name_prefix="segmentation") as background:
             segmenting = background.submit(self.segmenter.segment, small) if cfg.overlap else None
-            classes = None
-            if self.semantic is not None:
-                classes = background.submit(self.semantic.semantics, edge_img, cfg.semantic_flip)
+            classes = background.submit(self.semantic.semantics, edge_img, cfg.semantic_flip) \
+                if self.semantic is not None and cfg.overlap else None
             edge = edge_vp(grey, focal / to_small if focal else None, cfg.edge_vp)
             # Every horizontal VP lies on the horizon: the best-supported one near the image gives
             # it (a VP far to the side has an unreliable row).
@@ -186,7 +186,10 @@ class Perceiver:
             lap("depth")
             segments = segmenting.result() if segmenting else self.segmenter.segment(small)
             lap("segmentation")
-            semantics: Semantics | None = classes.result() if classes is not None else None
+            semantics: Semantics | None = None
+            if self.semantic is not None:
+                semantics = classes.result() if classes is not None else self.semantic.semantics(edge_img,
+                                                                                                cfg.semantic_flip)
             lap("semantics")
         evidence = None
         if hint.floor_evidence is not None:

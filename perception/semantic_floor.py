@@ -19,13 +19,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 from scipy import ndimage
 from sklearn.ensemble import ExtraTreesClassifier
 
 from perception.floor import Floor, bottom_roi
-from perception.floor_likelihood import local_colour
+from perception.floor_likelihood import cie_lab, local_colour
 from perception.segmentation import Segments
 
 #: Multi-view floor evidence beyond ± this decides (as :data:`perception.floor._EVIDENCE`).
@@ -63,10 +62,7 @@ def image_floor_model(rgb: np.ndarray, p_floor: np.ndarray, cfg: SemanticFloorCo
     """(H, W) float32 0..1: how floor-like each pixel of the (H, W, 3) uint8 RGB image looks by
     its local colour, learnt from the pixels the (H, W) network probability ``p_floor`` is sure
     of; None when either side has fewer than ``cfg.min_samples`` of them."""
-    lab = cv2.cvtColor(rgb, cv2.COLOR_RGB2LAB).astype(np.float32)
-    lab[..., 0] *= 100.0 / 255.0
-    lab[..., 1:] -= 128.0
-    x = local_colour(lab, cfg.window).reshape(-1, 6)
+    x = local_colour(cie_lab(rgb), cfg.window).reshape(-1, 6)
     flat = p_floor.ravel()
     pos, neg = np.flatnonzero(flat > cfg.confident), np.flatnonzero(flat < 1 - cfg.confident)
     if len(pos) < cfg.min_samples or len(neg) < cfg.min_samples:

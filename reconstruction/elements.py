@@ -49,6 +49,7 @@ class ElementConfig:
     #: A stretch within this of a larger wall's plane, at most ``merge_deg`` off it and lying
     #: mostly beside it, is another layer of the same wall (a fused surface is a few cm thick).
     merge_m: float = 0.25
+    merge_deg: float = 10.0
     #: Cameras do not see through walls: a stretch with more than ``max_behind`` as many map
     #: vertices (``behind_heights_m`` high) as its own in the band ``behind_m`` behind it is a surface in front
     #: of another (an object's side, stereo's smear between an object and the wall behind it).
@@ -60,7 +61,6 @@ class ElementConfig:
     #: planes are furniture's (desks and open shelves 1.2 m wide, steel frames 0.9 m, up to 1.8 m high).
     short_m: float = 1.3
     tall_m: float = 2.0
-    merge_deg: float = 10.0
     #: Two walls at least 45 degrees apart whose ends lie this near where their planes cross meet
     #: there (a corner: the RANSAC gives the corner's points to one of them).
     join_m: float = 0.3
@@ -108,12 +108,11 @@ class Wall(Element):
 @dataclass
 class Surface(Element):
     """A piece of the map's own surface: ``xyz`` (V, 3), ``rgb`` (V, 3) uint8, ``faces`` (F, 3)
-    indices into them; ``map_vertices`` (V,) the map's vertex indices."""
+    indices into them."""
 
     xyz: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     rgb: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.uint8))
     faces: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.int64))
-    map_vertices: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
 
 
 @dataclass
@@ -320,8 +319,7 @@ def _surface(mesh: PlyMap, faces: np.ndarray, key: str, label: Label) -> Surface
     xyz = mesh.xyz[used].astype(np.float64)
     hull = cv2.convexHull(xyz[:, :2].astype(np.float32))[:, 0, :].astype(np.float64)
     return Surface(key, label, float(mesh.confidence[used].mean()), len(used), hull, float(xyz[:, 2].min()),
-                   float(xyz[:, 2].max()), xyz=xyz, rgb=mesh.rgb[used], faces=inverse.reshape(-1, 3),
-                   map_vertices=used)
+                   float(xyz[:, 2].max()), xyz=xyz, rgb=mesh.rgb[used], faces=inverse.reshape(-1, 3))
 
 
 def touched(elements: list[Element], points: np.ndarray, near_m: float = 0.05) -> list[Element]:

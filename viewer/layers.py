@@ -50,7 +50,7 @@ def nice_length(extent_m: float) -> float:
 
 def legend_html(mode: str = "label") -> str:
     """A small HTML legend for colour mode ``mode`` (:data:`COLOR_MODES`): the label colours, the
-    confidence's grey scale with its numbers, or a note that the colours are the scan's own."""
+    confidence's colour ramp with its numbers, or a note that the colours are the scan's own."""
     if mode == "confidence":  # the ramp vertex_colors draws, with its numbers
         values = np.linspace(0, 1, 11)
         ramp = vertex_colors("confidence", np.zeros((11, 3), np.uint8), np.zeros(11, np.uint8), values)
