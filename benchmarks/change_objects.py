@@ -3,7 +3,7 @@ the compare stage: each site's per-point analysis (the slow part) is made once u
 registration and cached, then ``change_objects`` runs per setting.
 
     .venv/bin/python benchmarks/change_objects.py W1:random-1 W2:random-2 ... \\
-        [--set min_area_ratio=0.3 --set max_move_m=4] [--cache DIR]
+        [--set min_similarity=0.4 --set max_move_m=4] [--cache DIR]
 
 Prints, per site and in total over the sites: true (observable) changes, found, correctly
 typed, false objects (and per 10 m), unobserved places reported. Sites come from
@@ -43,7 +43,7 @@ def main() -> None:
     ap.add_argument("--cache", type=Path, default=Path("/tmp/mapreview-analysis"))
     ap.add_argument("--false", action="store_true", help="list the false change objects")
     ap.add_argument("--geometry", action="store_true",
-                    help="pair moves by label, size and colour instead of by the objects' images")
+                    help="pair moves by shape and look alone, without the objects' images")
     ap.add_argument("--min-matches", type=int, default=AppearanceConfig().min_matches)
     args = ap.parse_args()
     types = {f.name: f.type for f in fields(ChangeConfig)}
@@ -101,7 +101,7 @@ def main() -> None:
           f"({total['changes_correct'] / n:.0%}), false {total['false_changes']:.0f} "
           f"({total['false_changes'] / max(total['driven_m'], 1e-9) * 10:.2f} per 10 m), "
           f"unobserved reported {total['unobserved_reported']:.0f}   settings: {changes or 'defaults'}, moves by "
-          + ("label, size and colour" if args.geometry else f"images (>= {args.min_matches} matches)"))
+          + ("shape and look" if args.geometry else f"images (>= {args.min_matches} matches), then shape and look"))
 
 
 if __name__ == "__main__":

@@ -24,8 +24,8 @@ footprints lie within ``merge_gap_m`` are united (the parts of one object), and 
 (too few points, too thin, or changed over too little of the whole object). A removed and an
 added object of the same label within ``max_move_m`` pair up as one *moved* object when a
 same-object test says so (their images, :mod:`reconstruction.appearance`; surest pairs
-first), or without one, when their height, footprint area and colour are similar (closest
-pairs first).
+first), or else when their shapes and looks are alike (:func:`similarity`: height profile and
+chroma; most alike first).
 """
 
 from __future__ import annotations
@@ -33,6 +33,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 from sklearn.cluster import DBSCAN
@@ -40,6 +41,12 @@ from sklearn.cluster import DBSCAN
 from perception.labels import Label
 
 SAME, CHANGED, UNOBSERVED = 0, 1, 2
+#: The frames of each drive kept per change object, those that see most of it first.
+FRAMES_KEPT = 3
+#: Height bins of an object's shape (metres above the floor) and chroma bins of its look (CIE
+#: a*, b* within this far of grey, in 8-bit Lab units).
+HEIGHT_BINS = np.linspace(0.0, 2.4, 13)
+CHROMA_RANGE, CHROMA_BINS = 32, 8
 #: ``same(removed, added)`` -> how sure it is that they are one object (0: not).
 SameTest = Callable[["ChangeObject", "ChangeObject"], float]
 
@@ -61,7 +68,7 @@ class ChangeConfig:
     max_height_m: float = 2.2  #: below the ceiling
     cluster_eps_m: float = 0.1
     #: Clusters whose footprints are this close are one object (its parts).
-    merge_gap_m: float = 0.4
+    merge_gap_m: float = 0.3
     min_cluster_points: int = 100
     min_extent_m: float = 0.15  #: the largest side of a change object's box
     #: ... and its footprint's smaller side: thinner is a fragment of a wall or panel fused a few
@@ -75,11 +82,9 @@ class ChangeConfig:
     #: An object stands on the floor: its lowest changed point is at most this high.
     max_base_m: float = 0.3
     max_move_m: float = 5.0
-    #: Pairing a removed and an added object as a move: height ratio and footprint-area ratio.
-    min_height_ratio: float = 0.45
-    min_area_ratio: float = 0.1
-    #: ... and the distance of their mean colours (RGB, 0..255): a moved object keeps its look.
-    max_color_distance: float = 40.0
+    #: Pairing a removed and an added object as a move without their images' word: the product
+    #: of their height profiles' and their chromas' histogram intersections (0..1) at least this.
+    min_similarity: float = 0.5
 
 
 @dataclass
@@ -185,8 +190,10 @@ class ChangeObject:
     distance_m: float | None = None
     #: (K, 2) footprint outline (convex hull in the floor plane), counter-clockwise.
     outline: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
-    #: (3,) mean RGB of its points (0..255): a moved object keeps its look.
-    color: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    #: Its shape and look, for pairing moves: the share of its points in each height bin
+    #: (``HEIGHT_BINS``), and in each (a*, b*) chroma bin (``CHROMA_BINS`` squared).
+    heights: np.ndarray = field(default_factory=lambda: np.zeros(len(HEIGHT_BINS) - 1))
+    chroma: np.ndarray = field(default_factory=lambda: np.zeros(CHROMA_BINS * CHROMA_BINS))
 
     @property
     def centre(self) -> np.ndarray:
@@ -227,14 +234,34 @@ def _clusters(states: SurfaceStates, kind: str, own_looked: np.ndarray, other_lo
         label = Label(int(labs[np.argmax(counts)])).name.lower()
         best_own = np.argsort(-own_looked[:, members].sum(axis=1), kind="stable")
         best_other = np.argsort(-other_looked[:, members].sum(axis=1), kind="stable")
-        frames_own = [int(own_idx[k]) for k in best_own[:3] if own_looked[k, members].any()]
-        frames_other = [int(other_idx[k]) for k in best_other[:3] if other_looked[k, members].any()]
+        frames_own = [int(own_idx[k]) for k in best_own[:FRAMES_KEPT] if own_looked[k, members].any()]
+        frames_other = [int(other_idx[k]) for k in best_other[:FRAMES_KEPT] if other_looked[k, members].any()]
         fa, fb = (frames_own, frames_other) if kind == "removed" else (frames_other, frames_own)
         out.append(ChangeObject(kind, label, lo.astype(float), hi.astype(float),
                                 float(np.prod(hi[:2] - lo[:2]) * hi[2]), len(members), fa, fb,
                                 outline=_hull(p[:, :2].astype(float)),
-                                color=states.rgb[members].astype(float).mean(axis=0)))
+                                heights=_share(np.histogram(p[:, 2], HEIGHT_BINS)[0]),
+                                chroma=_chroma(states.rgb[members])))
     return out
+
+
+def _share(counts: np.ndarray) -> np.ndarray:
+    return counts.astype(float) / max(float(counts.sum()), 1.0)
+
+
+def _chroma(rgb: np.ndarray) -> np.ndarray:
+    """(CHROMA_BINS**2,) the share of colours (N, 3) uint8 RGB in each CIE (a*, b*) bin near grey."""
+    lab = cv2.cvtColor(np.asarray(rgb, np.uint8)[None], cv2.COLOR_RGB2LAB)[0].astype(float)
+    edges = np.linspace(128 - CHROMA_RANGE, 128 + CHROMA_RANGE, CHROMA_BINS + 1)
+    return _share(np.histogram2d(lab[:, 1].clip(edges[0], edges[-1]), lab[:, 2].clip(edges[0], edges[-1]),
+                                 (edges, edges))[0].ravel())
+
+
+def similarity(removed: ChangeObject, added: ChangeObject) -> float:
+    """How alike two objects' shapes and looks are, 0..1: the product of their height profiles'
+    and their chroma histograms' intersections (a moved object keeps both, seen from any side;
+    a box and a bin differ in one or the other)."""
+    return float(np.minimum(removed.heights, added.heights).sum() * np.minimum(removed.chroma, added.chroma).sum())
 
 
 def _changed_share(states: SurfaceStates, members: np.ndarray, cfg: ChangeConfig) -> float:
@@ -281,27 +308,24 @@ def _pair_moves(removed: list[ChangeObject], added: list[ChangeObject], cfg: Cha
             d = float(np.linalg.norm(r.centre[:2] - a.centre[:2]))
             if d > cfg.max_move_m or r.label != a.label:
                 continue
-            if same is not None:  # their images say whether it is one object
-                score = same(r, a)
-                if score > 0:
-                    pairs.append((-score, d, i, j))
-                continue
-            hr = min(r.size[2], a.size[2]) / max(r.size[2], a.size[2], 1e-6)
-            area = [float(np.prod(o.size[:2])) for o in (r, a)]
-            ar = min(area) / max(max(area), 1e-9)
-            look = float(np.linalg.norm(r.color - a.color))
-            if hr >= cfg.min_height_ratio and ar >= cfg.min_area_ratio and look <= cfg.max_color_distance:
-                pairs.append((0, d, i, j))
+            # Their images' word first (features that move together), then shape and look.
+            matched = same(r, a) if same is not None else 0
+            alike = similarity(r, a)
+            if matched > 0:
+                pairs.append((0, -matched, i, j))
+            elif alike >= cfg.min_similarity:
+                pairs.append((1, -alike, i, j))
     used_r, used_a, moved = set(), set(), []
-    for _, d, i, j in sorted(pairs):
+    for *_, i, j in sorted(pairs):
         if i in used_r or j in used_a:
             continue
         used_r.add(i)
         used_a.add(j)
         r, a = removed[i], added[j]
+        d = float(np.linalg.norm(r.centre[:2] - a.centre[:2]))
         moved.append(ChangeObject("moved", a.label, a.box_min, a.box_max, a.volume_m3, r.points + a.points,
                                   r.frames_a or a.frames_a, a.frames_b or r.frames_b, r.box_min, r.box_max, d,
-                                  a.outline, a.color))
+                                  a.outline, a.heights, a.chroma))
     rest = [r for i, r in enumerate(removed) if i not in used_r] + [a for j, a in enumerate(added) if j not in used_a]
     return moved + rest
 
@@ -338,8 +362,8 @@ def change_objects(an: Analysis, cfg: ChangeConfig = ChangeConfig(), same: SameT
                    ) -> list[ChangeObject]:
     """Cluster A's changed points into removed objects and B's into added ones; pair moves:
     by ``same(removed, added)`` (> 0: one object, the larger the surer; e.g. their images,
-    :class:`reconstruction.appearance.SameObject`) when given, else by label, size and colour.
-    Largest first."""
+    :class:`reconstruction.appearance.SameObject`) when given, else (or when it says no) by
+    their shapes and looks (:func:`similarity`). Largest first."""
     removed = _clusters(an.a, "removed", an.a_looked_by_a, an.a_looked_by_b, an.frames_a, an.frames_b, cfg)
     added = _clusters(an.b, "added", an.b_looked_by_b, an.b_looked_by_a, an.frames_b, an.frames_a, cfg)
     objs = _pair_moves(removed, added, cfg, same)

@@ -5,6 +5,7 @@ a box that one drive saw and the other saw through."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from scipy.spatial.transform import Rotation
 
 from perception.labels import Label
@@ -14,9 +15,12 @@ from reconstruction.changes import (
     SAME,
     UNOBSERVED,
     ChangeConfig,
+    ChangeObject,
     DepthView,
+    _pair_moves,
     analyse,
     change_objects,
+    similarity,
 )
 from reconstruction.localise import _fit
 
@@ -188,3 +192,37 @@ def test_localise_without_a_first_registration_finds_the_drives_similarity():
     assert np.allclose(loc.a_from_b, a_from_b_true, atol=0.01) and loc.centre_rms_m < 0.01
     # A wrong first registration (the identity: B's frames looked for 4 m off) finds nothing.
     assert localise(a, b, np.eye(4), LocaliseConfig()) is None
+
+
+def _object(kind: str, centre, rgb, heights, n: int = 400) -> ChangeObject:
+    """A change object standing at ``centre`` (x, y) whose points have colours near ``rgb`` and
+    heights drawn from ``heights`` (metres), as :func:`change_objects` makes them."""
+    from reconstruction.changes import HEIGHT_BINS, _chroma, _share
+
+    rng = np.random.default_rng(len(kind) + int(10 * centre[0]))
+    z = rng.choice(heights, n)
+    colours = np.clip(np.asarray(rgb) + rng.normal(0, 6, (n, 3)), 0, 255).astype(np.uint8)
+    c = np.asarray(centre, float)
+    return ChangeObject(kind, "obstacle", np.r_[c - 0.25, 0.0], np.r_[c + 0.25, z.max()], 0.1, n,
+                        heights=_share(np.histogram(z, HEIGHT_BINS)[0]), chroma=_chroma(colours))
+
+
+def test_moves_pair_objects_alike_in_shape_and_look_and_not_others():
+    chair = np.r_[np.linspace(0.0, 0.45, 30), np.full(20, 0.45), np.linspace(0.45, 0.9, 20)]  # legs, seat, back
+    box = np.linspace(0.0, 0.6, 60)
+    removed = [_object("removed", (1.0, 0.0), (150, 90, 60), chair),  # a brown chair
+               _object("removed", (6.0, 0.0), (60, 90, 160), box)]  # a blue box
+    added = [_object("added", (3.0, 1.0), (150, 90, 60), chair),  # the chair, 2.2 m on
+             _object("added", (7.0, 1.5), (160, 160, 60), box)]  # a yellow box: another object
+    assert similarity(removed[0], added[0]) > 0.8 and similarity(removed[1], added[1]) < 0.3
+    assert similarity(removed[0], added[1]) < 0.3  # neither shape nor look
+    an_objects = _pair_moves(removed, added, ChangeConfig())
+    kinds = sorted((o.kind, round(float(o.centre[0]))) for o in an_objects)
+    assert kinds == [("added", 7), ("moved", 3), ("removed", 6)]
+    (moved,) = [o for o in an_objects if o.kind == "moved"]
+    assert moved.distance_m == pytest.approx(np.hypot(2.0, 1.0)) and np.allclose(moved.from_min[:2], [0.75, -0.25])
+    # The images' word comes first: they say the blue box is the yellow one (say, repainted).
+    said = _pair_moves(removed, added, ChangeConfig(), same=lambda r, a: 12 if r is removed[1] and a is added[1] else 0)
+    assert sorted(o.kind for o in said) == ["moved", "moved"]
+    # Beyond max_move_m nothing pairs.
+    assert not [o for o in _pair_moves(removed, added, ChangeConfig(max_move_m=1.0)) if o.kind == "moved"]
