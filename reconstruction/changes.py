@@ -227,7 +227,8 @@ def _clusters(states: SurfaceStates, kind: str, own_looked: np.ndarray, other_lo
         lo, hi = p.min(axis=0), p.max(axis=0)
         if (hi - lo).max() < cfg.min_extent_m or (hi - lo)[:2].min() < cfg.min_thickness_m or lo[2] > cfg.max_base_m:
             continue
-        if _changed_share(states, members, cfg) < cfg.min_changed_share:
+        whole = _whole(states, members, cfg)
+        if float((states.state[whole] == CHANGED).mean()) < cfg.min_changed_share:
             continue
         lo = np.r_[lo[:2], 0.0]  # it stands on the floor
         labs, counts = np.unique(states.labels[members], return_counts=True)
@@ -240,8 +241,8 @@ def _clusters(states: SurfaceStates, kind: str, own_looked: np.ndarray, other_lo
         out.append(ChangeObject(kind, label, lo.astype(float), hi.astype(float),
                                 float(np.prod(hi[:2] - lo[:2]) * hi[2]), len(members), fa, fb,
                                 outline=_hull(p[:, :2].astype(float)),
-                                heights=_share(np.histogram(p[:, 2], HEIGHT_BINS)[0]),
-                                chroma=_chroma(states.rgb[members])))
+                                heights=_share(np.histogram(states.xyz[whole, 2], HEIGHT_BINS)[0]),
+                                chroma=_chroma(states.rgb[whole])))
     return out
 
 
@@ -264,9 +265,9 @@ def similarity(removed: ChangeObject, added: ChangeObject) -> float:
     return float(np.minimum(removed.heights, added.heights).sum() * np.minimum(removed.chroma, added.chroma).sum())
 
 
-def _changed_share(states: SurfaceStates, members: np.ndarray, cfg: ChangeConfig) -> float:
-    """The share of the whole object (its changed ``members`` and the points of its own map
-    connected to them within ``cluster_eps_m``, floor, walls and ceiling aside) that changed."""
+def _whole(states: SurfaceStates, members: np.ndarray, cfg: ChangeConfig) -> np.ndarray:
+    """The whole object in its own map: its changed ``members`` and the points connected to them
+    within ``cluster_eps_m`` (floor, walls and ceiling aside). Point indices."""
     p = states.xyz
     lo, hi = p[members].min(axis=0) - 1.0, p[members].max(axis=0) + 1.0
     structure = np.isin(states.labels, [Label.FLOOR, Label.WALL, Label.CEILING])
@@ -274,8 +275,7 @@ def _changed_share(states: SurfaceStates, members: np.ndarray, cfg: ChangeConfig
                           & (p[:, 2] < cfg.max_height_m))
     near = np.union1d(near, members)
     ids = DBSCAN(eps=cfg.cluster_eps_m, min_samples=1).fit_predict(p[near])
-    whole = near[np.isin(ids, np.unique(ids[np.isin(near, members)]))]
-    return float((states.state[whole] == CHANGED).mean())
+    return near[np.isin(ids, np.unique(ids[np.isin(near, members)]))]
 
 
 def _merge_parts(parts: list[np.ndarray], xyz: np.ndarray, gap_m: float) -> list[np.ndarray]:
