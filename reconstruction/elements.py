@@ -67,6 +67,10 @@ class ElementConfig:
     min_surface_faces: int = 100  #: an obstacle has at least this many triangles ...
     min_surface_size_m: float = 0.1  #: ... and is at least this large across
     join_gap_m: float = 0.05  #: parts of an object this near each other are one object
+    #: Walls this close (degrees) to square with the site's main direction (the length-weighted
+    #: direction, modulo 90 degrees, of the walls square with the longest) are turned square about
+    #: their middles: buildings are mostly built square, and a short wall's fit is uncertain.
+    square_deg: float = 3.0
 
 
 @dataclass
@@ -225,7 +229,7 @@ def _walls(mesh: PlyMap, cfg: ElementConfig) -> tuple[list[Wall], int]:
         conf = float(mesh.confidence[wall[s.points]].mean())
         walls.append(Wall("", Label.WALL, conf, len(s.points), np.zeros((0, 2)), 0.0, top, start=start, end=end, inward=inward,
                           thickness=cfg.wall_thickness_m))
-    walls = _joined(_distinct(walls, cfg), cfg)
+    walls = _joined(_squared(_distinct(walls, cfg), cfg), cfg)
     walls.sort(key=lambda w: (-w.length, tuple(np.round(w.start, 3))))
     for i, w in enumerate(walls):
         w.key = f"wall-{i}"
@@ -252,6 +256,33 @@ def _distinct(walls: list[Wall], cfg: ElementConfig) -> list[Wall]:
         if not layer:
             kept.append(w)
     return kept
+
+
+def _squared(walls: list[Wall], cfg: ElementConfig) -> list[Wall]:
+    """The walls within ``square_deg`` of square with the site's main direction turned square
+    about their middles (the seen face's side kept); the others as they are."""
+    if not walls:
+        return walls
+    theta = np.array([np.arctan2(*(w.end - w.start)[::-1]) for w in walls])
+    weight = np.array([w.length for w in walls])
+
+    def off(main: float) -> np.ndarray:  # each wall's angle to the nearest square direction
+        return (theta - main + np.pi / 4) % (np.pi / 2) - np.pi / 4
+
+    # The main direction: from the longest wall's, the length-weighted mean of the walls near
+    # square with it (walls at other angles do not pull it).
+    main = float(theta[np.argmax(weight)])
+    for _ in range(2):
+        near = np.abs(off(main)) <= np.radians(cfg.square_deg)
+        main += float(np.sum(weight[near] * off(main)[near]) / np.sum(weight[near]))
+    for w, o in zip(walls, off(main)):
+        if 0 < abs(o) <= np.radians(cfg.square_deg):
+            c, s_ = np.cos(-o), np.sin(-o)
+            R = np.array([[c, -s_], [s_, c]])
+            mid = (w.start + w.end) / 2
+            w.start, w.end = mid + R @ (w.start - mid), mid + R @ (w.end - mid)
+            w.inward = R @ w.inward
+    return walls
 
 
 def _joined(walls: list[Wall], cfg: ElementConfig) -> list[Wall]:

@@ -9,7 +9,7 @@ import trimesh
 
 from backend.plyio import PlyMap
 from perception.labels import Label
-from reconstruction.elements import ElementConfig, Slab, Wall, map_elements, touched
+from reconstruction.elements import ElementConfig, Slab, Wall, _squared, map_elements, touched
 
 STEP = 0.03
 
@@ -104,3 +104,26 @@ def test_a_drawing_touches_the_elements_under_it(room):
     assert len(hit) == 1 and isinstance(hit[0], Wall) and hit[0].start[1] == pytest.approx(0.0, abs=0.03)
     assert [type(e) for e in touched(found, [[3.5, 2.5, 0.0]])] == [Slab]  # a point on the open floor
     assert touched(found, [[9.0, 9.0, 0.0]]) == []
+
+
+def _wall(a, b) -> Wall:
+    a, b = np.array(a, float), np.array(b, float)
+    d = (b - a) / np.linalg.norm(b - a)
+    return Wall("", Label.WALL, 1.0, 100, np.zeros((0, 2)), 0.0, 2.0, start=a, end=b, inward=np.array([-d[1], d[0]]))
+
+
+def test_walls_nearly_square_with_the_site_are_turned_square_and_others_kept():
+    # The site's long walls run about 0.7 degrees off x; a short wall fitted 2 degrees off them
+    # turns square with them, a 45-degree wall and one 10 degrees off keep their own angles.
+    walls = [_wall((0, 0), (8, 0.1)), _wall((8, 0), (7.9, 5)), _wall((0, 3), (1.5, 3.05)),
+             _wall((2, 2), (3, 3)), _wall((5, 1), (6.5, 1.26))]
+    before = [np.degrees(np.arctan2(*(w.end - w.start)[::-1])) for w in walls]
+    mids = [(w.start + w.end) / 2 for w in walls]
+    after = [np.degrees(np.arctan2(*(w.end - w.start)[::-1])) for w in _squared(walls, ElementConfig())]
+    main = after[0]
+    assert abs(main - before[0]) < 0.5 and abs(after[1] - 90 - main) < 1e-9 and abs(after[2] - main) < 1e-9
+    assert after[3] == pytest.approx(before[3]) and after[4] == pytest.approx(before[4])
+    for w, m, b in zip(walls, mids, before):
+        assert np.allclose((w.start + w.end) / 2, m)  # turned about its middle, its length kept
+        d = (w.end - w.start) / w.length
+        assert abs(float(d @ w.inward)) < 1e-9 and w.inward @ np.array([-np.sin(np.radians(b)), np.cos(np.radians(b))]) > 0.99
