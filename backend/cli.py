@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import traceback
 from pathlib import Path
@@ -252,9 +253,17 @@ def cmd_eval(args: argparse.Namespace) -> int:
         if args.json:
             Path(args.json).write_text(json.dumps(result, indent=1))
         return 0
-    if args.dataset is None:
+    if args.from_reviews:
+        if args.kind != "obstacles" or args.dataset is not None:
+            raise MapreviewError("--from-reviews SITE VERSION scores `eval obstacles` against a version's reviews, "
+                                 "with no DATASET")
+        from backend.evaluate_perception import reviewed_images
+
+        site, version = args.from_reviews
+        args.dataset = reviewed_images(Workspace.resolve(args.workspace), site, version)
+    elif args.dataset is None:
         raise MapreviewError(f"eval {args.kind} needs a DATASET folder")
-    dataset = Path(args.dataset).expanduser().resolve()
+    dataset = args.dataset if args.from_reviews else Path(args.dataset).expanduser().resolve()
     if args.kind == "fusion":
         from backend.evaluate_fusion import eval_fusion, format_fusion
         from backend.perceive import PerceiveConfig
@@ -280,7 +289,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
                 bar.update(done - bar.n)
             result = run(dataset, _perception_config(args), stride=args.stride, limit=args.limit, progress=progress)
         result["preset"] = args.preset
-        print(f"preset: {args.preset}")
+        if args.from_reviews:
+            result["dataset"] = "reviews of " + "/".join(args.from_reviews)
+        print(f"preset: {args.preset}; {result.get('dataset')}")
         print(fmt(result))
         if args.json:
             Path(args.json).write_text(json.dumps(result, indent=1))
@@ -494,6 +505,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stride", type=int, default=1, help="every Nth frame")
     p.add_argument("--limit", type=int, default=None, help="at most N frames (after the stride)")
     p.add_argument("--json", metavar="PATH", help="also write the figures as JSON")
+    p.add_argument("--from-reviews", nargs=2, metavar=("SITE", "VERSION"),
+                   help="obstacles: score single-image perception on a version's reviewed frames, each review "
+                        "its label (a site's own benchmark, built by reviewing in the viewer)")
     p.add_argument("--self-calibrate", action="store_true",
                    help="poses, fusion: leave the sequence's camera-intrinsics.txt out and let SfM calibrate the "
                         "camera, as for a drive whose intrinsics are unknown")
@@ -533,6 +547,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted; what was committed before is kept", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # the reader left (`mapreview frames ... | head`): stop quietly
+        # Python flushes stdout again at exit; point it at /dev/null so that flush cannot fail.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141  # 128 + SIGPIPE, as a shell reports it
 
 
 if __name__ == "__main__":

@@ -18,6 +18,7 @@ from collections import defaultdict
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -30,6 +31,9 @@ from perception.image import PerceptionError
 from perception.obstacles import fuse
 from perception.pipeline import PerceptionConfig
 from reconstruction.frames import IMAGE_SUFFIXES, FrameSourceError, decode_image
+
+if TYPE_CHECKING:
+    from backend.workspace import Workspace
 
 
 def _perceive_one(job: tuple[Path, float | None]):
@@ -301,6 +305,24 @@ def read_labelled_images(folder: Path, stride: int = 1, limit: int | None = None
     return LabelledImages(paths, obstacle, sparse, focal)
 
 
+def reviewed_images(workspace: Workspace, site: str, version: str) -> LabelledImages:
+    """A version's reviewed frames as a labelled image set: each frame's latest review says
+    whether an obstacle stands in its path (:func:`backend.review.review_truth`); the focal
+    length is the registered frames' median (pixels, at the frames' size)."""
+    from backend.mapview import load_frames
+    from backend.review import latest_reviews
+
+    reviews = latest_reviews(workspace, site, version)
+    frames = {f.idx: f for f in load_frames(workspace, site, version)}
+    rows = [(frames[i].image, r["obstacle"]) for i, r in sorted(reviews.items()) if r["obstacle"] is not None]
+    if not rows:
+        raise MapreviewError(f"{site}/{version} has no reviewed frames to score against (review frames in the "
+                             "viewer's frame inspector first)")
+    focals = [f.K[0, 0] for f in frames.values() if f.K is not None]
+    return LabelledImages([p for p, _ in rows], [t for _, t in rows], [None] * len(rows),
+                          float(np.median(focals)) if focals else None)
+
+
 #: The module combinations of the paper's Table 5, as functions of (gap, dispersion, depth).
 COMBINATIONS: dict[str, Callable[[bool, bool, bool], bool]] = {
     "gap": lambda g, s, d: g,
@@ -313,13 +335,19 @@ COMBINATIONS: dict[str, Callable[[bool, bool, bool], bool]] = {
 }
 
 
-def eval_obstacles(folder: Path, cfg: PerceptionConfig = PerceptionConfig(), *, stride: int = 1,
+def eval_obstacles(folder: Path | LabelledImages, cfg: PerceptionConfig = PerceptionConfig(), *, stride: int = 1,
                    limit: int | None = None, progress=None) -> dict:
     """"Obstacle in the driving path" scores of the fused verdict, of each module and each pair
     (pairs: obstacle when both say so), and of the fused verdict on sparse-obstacle frames; with
     them, what calling every frame an obstacle scores (``always_obstacle``: F1 says little where
-    most frames hold one)."""
-    data = read_labelled_images(folder, stride, limit)
+    most frames hold one). Single-image perception on a labelled image folder, or on images
+    already labelled (e.g. a version's reviews, :func:`reviewed_images`)."""
+    if isinstance(folder, LabelledImages):
+        data = LabelledImages(*(_select(x, stride, limit) for x in (folder.paths, folder.obstacle, folder.sparse)),
+                              folder.focal_px)
+        source = "labelled images"
+    else:
+        data, source = read_labelled_images(folder, stride, limit), str(folder)
     votes, per_image, secs = [], [], []
     for (path, _, r), truth, sp in zip(perceive_all([(p, data.focal_px) for p in data.paths], cfg,
                                                     progress=progress), data.obstacle, data.sparse):
@@ -340,7 +368,7 @@ def eval_obstacles(folder: Path, cfg: PerceptionConfig = PerceptionConfig(), *, 
     per_module = {name: score(np.array([f(*x) for x in votes], bool)) for name, f in COMBINATIONS.items()}
     fused = np.array([f["fused"] for f in per_image], bool)
     sparse_known = [s for s in data.sparse if s is not None]
-    result = {"dataset": str(folder), "frames": len(per_image), **{k: v for k, v in per_module["fused"].items()
+    result = {"dataset": source, "frames": len(per_image), **{k: v for k, v in per_module["fused"].items()
                                                                    if k != "frames"},
               "per_module": per_module, "always_obstacle": score(np.ones(len(truth), bool)),
               "seconds_per_frame": float(np.mean(secs)), "per_image": per_image}

@@ -241,4 +241,28 @@ MIGRATIONS += (
     )),
 )
 
+MIGRATIONS += (
+    Migration(5, "reviews fit the verdict: correct free frames and missed obstacles, and the verdict reviewed", (
+        # A review judges the frame's fused obstacle verdict as it was: ``true_positive`` /
+        # ``false_positive`` of an obstacle verdict, ``true_negative`` / ``false_negative`` (a
+        # missed obstacle) of a free one, ``wrong_label`` of either. The CHECK changes, so the
+        # table is rebuilt (its ids kept).
+        """CREATE TABLE reviews_v5 (
+            review_id INTEGER PRIMARY KEY DEFAULT nextval('review_ids'),
+            version_id INTEGER NOT NULL,
+            frame_idx INTEGER NOT NULL,
+            verdict VARCHAR NOT NULL CHECK (verdict IN ('true_positive', 'false_positive', 'true_negative',
+                                                        'false_negative', 'wrong_label')),
+            author VARCHAR NOT NULL,
+            note VARCHAR,
+            created_at TIMESTAMP NOT NULL,
+            reviewed_obstacle BOOLEAN         -- the fused verdict reviewed (NULL: stored before schema 5)
+        )""",
+        """INSERT INTO reviews_v5 SELECT review_id, version_id, frame_idx, verdict, author, note, created_at, NULL
+            FROM reviews""",
+        "DROP TABLE reviews",
+        "ALTER TABLE reviews_v5 RENAME TO reviews",
+    )),
+)
+
 LATEST = MIGRATIONS[-1].version

@@ -19,7 +19,20 @@ from backend.errors import MapreviewError
 from backend.store import utcnow
 from backend.workspace import Workspace
 
-VERDICTS = ("true_positive", "false_positive", "wrong_label")
+#: Review verdicts, each judging the frame's fused obstacle verdict: of an obstacle verdict
+#: ``true_positive`` / ``false_positive``, of a free one ``true_negative`` / ``false_negative`` (a
+#: missed obstacle); ``wrong_label`` of either (the verdict stands, a label on the frame is wrong).
+VERDICTS = ("true_positive", "false_positive", "true_negative", "false_negative", "wrong_label")
+#: The verdicts that fit a frame, by its fused obstacle verdict (True: obstacle).
+FITTING = {True: ("true_positive", "false_positive", "wrong_label"),
+           False: ("true_negative", "false_negative", "wrong_label")}
+
+
+def review_truth(verdict: str, reviewed_obstacle: bool | None) -> bool | None:
+    """What a review says of the truth: is there an obstacle in the driving path? ``wrong_label``
+    keeps the verdict reviewed; None where that is unknown (a review stored before schema 5)."""
+    said = {"true_positive": True, "false_positive": False, "true_negative": False, "false_negative": True}
+    return said.get(verdict, reviewed_obstacle)
 #: ``note``: a topic without a drawing (only a view), as BCF files from other tools carry them.
 KINDS = ("polyline", "polygon", "freehand", "measurement", "note")
 STATUSES = ("open", "in progress", "resolved")
@@ -29,7 +42,12 @@ CATEGORIES = ("missing in drawing", "new object", "removed object", "moved objec
 
 def add_review(workspace: Workspace, site: str, version: str, frame_idx: int, verdict: str, author: str,
                note: str | None = None) -> int:
-    """Store a review verdict on a frame's obstacle result; returns its id."""
+    """Store a review verdict on a frame's fused obstacle verdict; returns its id.
+
+    Raises:
+        MapreviewError: an unknown verdict or frame, no author, a frame not perceived yet, or a
+            verdict that does not fit the frame's (e.g. "false positive" on a free frame).
+    """
     if verdict not in VERDICTS:
         raise MapreviewError(f"unknown review verdict {verdict!r}; choose one of {', '.join(VERDICTS)}")
     if not author.strip():
@@ -39,18 +57,31 @@ def add_review(workspace: Workspace, site: str, version: str, frame_idx: int, ve
         vid = store.require_version(con, site, version)
         if con.execute("SELECT 1 FROM frames WHERE version_id = ? AND idx = ?", [vid, frame_idx]).fetchone() is None:
             raise MapreviewError(f"{site}/{version} has no frame {frame_idx}")
+        row = con.execute("SELECT verdict FROM detections WHERE version_id = ? AND frame_idx = ? AND module = 'fused'",
+                          [vid, frame_idx]).fetchone()
+        if row is None or row[0] is None:
+            raise MapreviewError(f"{site}/{version} frame {frame_idx} has no obstacle verdict to review "
+                                 "(not perceived yet: `mapreview process`)")
+        obstacle = bool(row[0])
+        if verdict not in FITTING[obstacle]:
+            raise MapreviewError(f"{site}/{version} frame {frame_idx} was found {'obstacle' if obstacle else 'free'}: "
+                                 f"review it as one of {', '.join(FITTING[obstacle])}, not {verdict}")
         return int(con.execute(
-            "INSERT INTO reviews (version_id, frame_idx, verdict, author, note, created_at) VALUES (?, ?, ?, ?, ?, ?) "
-            "RETURNING review_id", [vid, frame_idx, verdict, author.strip(), note, utcnow()]).fetchone()[0])
+            "INSERT INTO reviews (version_id, frame_idx, verdict, author, note, created_at, reviewed_obstacle) "
+            "VALUES (?, ?, ?, ?, ?, ?, ?) RETURNING review_id",
+            [vid, frame_idx, verdict, author.strip(), note, utcnow(), obstacle]).fetchone()[0])
 
 
 def latest_reviews(workspace: Workspace, site: str, version: str) -> dict[int, dict]:
-    """frame index -> its latest review ``{"verdict", "author", "note", "created_at"}``."""
+    """frame index -> its latest review ``{"verdict", "author", "note", "created_at", "obstacle"}``
+    (``obstacle``: what the review says of the truth, :func:`review_truth`)."""
     with workspace.store().version_reader(site, version) as (con, vid):
-        rows = con.execute("SELECT frame_idx, verdict, author, note, created_at FROM reviews WHERE version_id = ? "
+        rows = con.execute("SELECT frame_idx, verdict, author, note, created_at, reviewed_obstacle FROM reviews "
+                           "WHERE version_id = ? "
                            "QUALIFY row_number() OVER (PARTITION BY frame_idx ORDER BY review_id DESC) = 1",
                            [vid]).fetchall()
-    return {i: {"verdict": v, "author": a, "note": n, "created_at": t} for i, v, a, n, t in rows}
+    return {i: {"verdict": v, "author": a, "note": n, "created_at": t, "obstacle": review_truth(v, o)}
+            for i, v, a, n, t, o in rows}
 
 
 @dataclass

@@ -46,3 +46,23 @@ def test_compare_refuses_bad_pairs_with_one_error_line_and_stores_nothing(tmp_pa
         assert con.execute("SELECT count(*) FROM runs WHERE stage = 'compare'").fetchone() == (0,)
         assert con.execute("SELECT count(*) FROM comparisons").fetchone() == (0,)
         assert con.execute("SELECT count(*) FROM frames").fetchone() == (3 * 48,)
+
+
+def test_a_reader_that_leaves_early_ends_the_command_quietly(tmp_path):
+    # `mapreview frames ... | head -1`: the pipe closes while the command still writes.
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = ("import sys; from backend import cli\n"
+            "def flood(args):\n"  # a command with much more to say than a pipe holds
+            "    for i in range(200000): print(f'line {i} ' + 'x' * 60)\n"
+            "    return 0\n"
+            "cli.cmd_status = flood\n"
+            "sys.exit(cli.main(['--workspace', sys.argv[1], 'status']))\n")
+    child = subprocess.Popen([sys.executable, "-c", code, str(tmp_path)], stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, cwd=Path(__file__).parents[2])
+    assert child.stdout.readline().startswith(b"line 0")
+    child.stdout.close()
+    err = child.stderr.read().decode()
+    assert child.wait(timeout=60) == 141 and "Traceback" not in err and "BrokenPipe" not in err

@@ -25,9 +25,13 @@ def ws(tmp_path) -> Workspace:
     store = ws.store()
     with store.transaction() as con:
         vid = store.ensure_version(con, "site", "v1", source="/drive", source_kind="images")
-        for i in range(3):
+        # Frames 0 and 1 were found obstacle, 2 free; 3 is not perceived.
+        for i in range(4):
             con.execute("INSERT INTO frames (version_id, idx, image_path, source_name, width, height, sharpness) "
                         "VALUES (?, ?, ?, ?, 640, 480, 10)", [vid, i, f"f/{i}.png", f"{i}.png"])
+        for i, obstacle in ((0, True), (1, True), (2, False)):
+            con.execute("INSERT INTO detections (version_id, frame_idx, module, run_id, verdict) "
+                        "VALUES (?, ?, 'fused', 1, ?)", [vid, i, obstacle])
     return ws
 
 
@@ -36,13 +40,31 @@ def test_reviews_keep_every_verdict_and_report_the_latest(ws):
     add_review(ws, "site", "v1", 1, "false_positive", "bob", note="a poster")
     latest = latest_reviews(ws, "site", "v1")
     assert list(latest) == [1] and latest[1]["verdict"] == "false_positive" and latest[1]["author"] == "bob"
-    assert latest[1]["created_at"] <= utcnow()
+    assert latest[1]["created_at"] <= utcnow() and latest[1]["obstacle"] is False
     with pytest.raises(MapreviewError, match="unknown review verdict 'maybe'"):
         add_review(ws, "site", "v1", 1, "maybe", "ann")
     with pytest.raises(MapreviewError, match="has no frame 9"):
         add_review(ws, "site", "v1", 9, "true_positive", "ann")
     with pytest.raises(MapreviewError, match="needs an author"):
         add_review(ws, "site", "v1", 0, "true_positive", " ")
+
+
+def test_a_review_must_fit_the_frames_verdict_and_says_what_the_truth_is(ws):
+    with pytest.raises(MapreviewError, match="frame 2 was found free: review it as one of true_negative, "
+                                             "false_negative, wrong_label, not false_positive"):
+        add_review(ws, "site", "v1", 2, "false_positive", "ann")
+    with pytest.raises(MapreviewError, match="frame 0 was found obstacle: .* not false_negative"):
+        add_review(ws, "site", "v1", 0, "false_negative", "ann")
+    with pytest.raises(MapreviewError, match="frame 3 has no obstacle verdict to review"):
+        add_review(ws, "site", "v1", 3, "true_negative", "ann")
+    assert latest_reviews(ws, "site", "v1") == {}  # nothing stored by the refusals
+    add_review(ws, "site", "v1", 0, "wrong_label", "ann")
+    add_review(ws, "site", "v1", 1, "true_positive", "ann")
+    add_review(ws, "site", "v1", 2, "false_negative", "ann")
+    truth = {i: r["obstacle"] for i, r in latest_reviews(ws, "site", "v1").items()}
+    assert truth == {0: True, 1: True, 2: True}  # a wrong label keeps the verdict; a missed obstacle is one
+    add_review(ws, "site", "v1", 2, "true_negative", "bob")
+    assert latest_reviews(ws, "site", "v1")[2]["obstacle"] is False
 
 
 def test_annotations_are_saved_updated_and_deleted(ws):
