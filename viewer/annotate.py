@@ -179,6 +179,14 @@ class AnnotatePanel:
         return ann
 
     # -- the list -----------------------------------------------------------------------------------
+    def drop_drawn(self) -> None:
+        """No version shown: its annotations and the drawing in progress leave the scene."""
+        with self._lock:
+            for h in self._drawn + self._preview:
+                h.remove()
+            self._drawn, self._preview, self.annotations, self.points = [], [], [], []
+            self.session._layers["annotations"] = self._drawn
+
     def refresh(self) -> None:
         """Re-read the version's annotations and redraw them (other browsers' included)."""
         s = self.session

@@ -35,6 +35,7 @@ from backend.workspace import Workspace
 from perception.labels import Label
 from reconstruction.fusion import MAP_LABELS
 from viewer.layers import label_mask, vertex_colors
+from viewer.minimap import Plan, floor_plan
 from viewer.session import Session
 
 log = logging.getLogger(__name__)
@@ -144,6 +145,16 @@ class LoadedMap:
             return tm.export(file_type="glb")
 
         return None if self.display is None else self._memo(("mesh", labels, float(cut_m), mode), make)
+
+    def plan(self, cut_m: float) -> Plan:
+        """The floor plan of the map below ``cut_m`` (metres), with the camera path (minimap)."""
+        def make():
+            mesh = self.view.mesh
+            path = np.array([f.world_from_cam[:3, 3] for f in self.view.frames if f.world_from_cam is not None])
+            xyz = mesh.xyz if mesh is not None else np.zeros((0, 3), np.float32)
+            labels = mesh.labels if mesh is not None else np.zeros(0, np.uint8)
+            return floor_plan(xyz, labels, path.reshape(-1, 3), *self.bounds, cut_m=cut_m, metric=self.view.metric)
+        return self._memo(("plan", round(cut_m, 2)), make)
 
     def reviews(self) -> dict[int, dict]:
         return latest_reviews(self.workspace, self.view.site, self.view.version)

@@ -6,6 +6,7 @@ filter (obstacle verdicts, modules that disagree, false positives, unregistered 
 
 from __future__ import annotations
 
+import html
 from typing import TYPE_CHECKING
 
 import cv2
@@ -14,16 +15,36 @@ import viser
 
 from backend.errors import MapreviewError
 from backend.mapview import MODULES, FrameInfo, frame_modules
-from backend.review import VERDICTS, add_review
+from backend.review import FITTING, add_review
+from perception.labels import LABEL_COLORS, Label
 from perception.obstacles import LinearBoundary
+from perception.overlay import OVERLAY_LEGEND
 from viewer.picking import project
 
 if TYPE_CHECKING:
     from viewer.session import Session
 
-FILTERS = ("all frames", "obstacle verdict", "modules disagree", "false positives", "unregistered")
-#: Width (pixels) of the image the inspector shows.
+FILTERS = ("all frames", "obstacle verdict", "modules disagree", "false positives", "missed obstacles", "wrong labels",
+           "reviewed", "unregistered")
+#: Each review verdict as its button says it.
+VERDICT_NAMES = {"true_positive": "true positive", "false_positive": "false positive", "true_negative": "correctly free",
+                 "false_negative": "missed obstacle", "wrong_label": "wrong label"}
+#: Frustum colours (RGB): obstacle / free verdicts, and the reviews that say the verdict is wrong.
+FRUSTUM_COLORS = {"obstacle": LABEL_COLORS[Label.OBSTACLE], "free": (40, 40, 40), "false_positive": (240, 150, 0),
+                  "false_negative": (150, 60, 210)}
+
+
+def frustum_color(obstacle: bool, review: dict | None) -> tuple[int, int, int]:
+    """A frame's frustum colour: its verdict's, or its review's where that says the verdict is wrong."""
+    verdict = (review or {}).get("verdict")
+    return FRUSTUM_COLORS.get(verdict) or FRUSTUM_COLORS["obstacle" if obstacle else "free"]
+#: Width (pixels) of the image the inspector shows, and of its panel (docked left).
 IMAGE_WIDTH = 480
+PANEL_WIDTH = IMAGE_WIDTH + 40
+#: The layers hidden while the camera views from a frame.
+PATH_LAYERS = ("frustums", "camera path")
+#: The frame's image over the map lies this far in front of its camera (metres).
+OVERLAY_DISTANCE_M = 0.05
 
 
 def frame_filter(name: str, frames: list[FrameInfo], reviews: dict[int, dict]) -> list[FrameInfo]:
@@ -33,6 +54,9 @@ def frame_filter(name: str, frames: list[FrameInfo], reviews: dict[int, dict]) -
         "obstacle verdict": lambda f: f.obstacle,
         "modules disagree": lambda f: f.disagree,
         "false positives": lambda f: reviews.get(f.idx, {}).get("verdict") == "false_positive",
+        "missed obstacles": lambda f: reviews.get(f.idx, {}).get("verdict") == "false_negative",
+        "wrong labels": lambda f: reviews.get(f.idx, {}).get("verdict") == "wrong_label",
+        "reviewed": lambda f: f.idx in reviews,
         "unregistered": lambda f: not f.registered,
     }[name]
     return [f for f in frames if keep(f)]
@@ -59,6 +83,15 @@ def inspector_image(frame: FrameInfo, mark: np.ndarray | None = None, width: int
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
+def overlay_legend_html() -> str:
+    """The overlay's marks as a legend of colour swatches (HTML), shown under the image."""
+    items = "".join(
+        f'<span style="display:inline-flex;align-items:center;margin:0 10px 2px 0;white-space:nowrap">'
+        f'<span style="width:12px;height:12px;background:rgb{c};border:1px solid #333;margin-right:4px"></span>'
+        f"{html.escape(words)}</span>" for c, words in OVERLAY_LEGEND)
+    return f'<div style="font-size:0.8em;line-height:1.3;padding:2px 8px">{items}</div>'
+
+
 def _verdict(v: bool | None) -> str:
     return "–" if v is None else ("**obstacle**" if v else "free")
 
@@ -77,18 +110,26 @@ class Inspector:
             self.slider = gui.add_slider("Frame", min=0, max=1, step=1, initial_value=0)
             self.step = gui.add_button_group("Step", ("◀ prev", "next ▶"))
             self.image = gui.add_image(np.full((IMAGE_WIDTH * 3 // 4, IMAGE_WIDTH, 3), 235, np.uint8), format="jpeg")
+            gui.add_html(overlay_legend_html())
             self.details = gui.add_markdown("Click a camera frustum, or pick a frame with the slider.")
             self.view_button = gui.add_button("View from this frame", icon=viser.Icon.CAMERA)
-            self.verdict = gui.add_button_group("Review", ("true positive", "false positive", "wrong label"))
+            self.overlay_opacity = gui.add_slider("Frame over the map", min=0.0, max=1.0, step=0.05, initial_value=0.0,
+                                                  hint="Viewing from the frame: its image over the map, this opaque")
+            self.verdict = gui.add_button_group("Review", tuple(VERDICT_NAMES[v] for v in FITTING[True]))
             self.review_md = gui.add_markdown("")
         self.panel.dock_left()
-        self.panel.set_width(IMAGE_WIDTH + 40)
+        self.panel.set_width(PANEL_WIDTH)
         self.filter.on_update(lambda _: self.refresh_frames())
         self.slider.on_update(lambda _: self._slider_moved())
         self.step.on_click(lambda e: self.step_by(-1 if e.target.value.startswith("◀") else 1))
         self.view_button.on_click(lambda _: self.view_from_frame())
-        self.verdict.on_click(lambda e: self.review(VERDICTS[("true positive", "false positive", "wrong label")
-                                                             .index(e.target.value)]))
+        self.overlay_opacity.on_update(lambda _: self._draw_overlay())
+        session.client.camera.on_update(lambda _: self._camera_moved())
+        self.viewing: FrameInfo | None = None  # the frame the camera is at ("View from this frame")
+        self._overlay: list = []
+        self._arrived = False  # the camera reached the frame viewed from
+        by_name = {name: v for v, name in VERDICT_NAMES.items()}
+        self.verdict.on_click(lambda e: self.review(by_name[e.target.value]))
         gui.add_command("Next frame", hotkey="arrowright").on_trigger(lambda _: self.step_by(1))
         gui.add_command("Previous frame", hotkey="arrowleft").on_trigger(lambda _: self.step_by(-1))
         self._syncing = False
@@ -135,8 +176,13 @@ class Inspector:
         self.image.image = inspector_image(frame, mark)
         self.details.content = self._details(frame, frame_modules(self.session.viewer.workspace, lm.view.site,
                                                                    lm.view.version, idx))
+        # The reviews that fit the verdict: "missed obstacle" on a free frame, "false positive" on an obstacle.
+        names = tuple(VERDICT_NAMES[v] for v in FITTING[frame.obstacle])
+        if self.verdict.options != names:
+            self.verdict.options = names
         self._show_review(lm.reviews().get(idx))
         self.panel.expand()
+        self.session.minimap_soon()
 
     def _details(self, frame: FrameInfo, modules: dict[str, dict]) -> str:
         b = self.session.loaded.view.boundaries
@@ -174,7 +220,7 @@ class Inspector:
 
     def _show_review(self, review: dict | None) -> None:
         self.review_md.content = ("No review yet." if review is None else
-                                  f"Reviewed **{review['verdict'].replace('_', ' ')}** by {review['author']} "
+                                  f"Reviewed **{VERDICT_NAMES[review['verdict']]}** by {review['author']} "
                                   f"at {review['created_at']:%Y-%m-%d %H:%M} UTC")
 
     def review(self, verdict: str) -> None:
@@ -188,15 +234,76 @@ class Inspector:
         except MapreviewError as exc:
             s.notify("Review not stored", str(exc), error=True)
             return
-        self._show_review(s.loaded.reviews().get(self.current.idx))
+        review = s.loaded.reviews().get(self.current.idx)
+        self._show_review(review)
         frustum = s._frustums.get(self.current.idx)
-        if frustum is not None and verdict == "false_positive":
-            frustum.color = (240, 150, 0)
+        if frustum is not None:
+            frustum.color = frustum_color(self.current.obstacle, review)
+
+    def clear(self) -> None:
+        """No version shown: no frames, an empty image."""
+        self._leave_frame()
+        self.frames, self.current = [], None
+        self.image.image = np.full((IMAGE_WIDTH * 3 // 4, IMAGE_WIDTH, 3), 235, np.uint8)
+        self.details.content = "No map shown."
+        self.review_md.content = ""
 
     def view_from_frame(self) -> None:
-        """Move the browser's camera to the current frame's pose and field of view."""
+        """Move the browser's camera to the current frame's pose and field of view; the frustums
+        and the camera path hide until the camera leaves (the frame's own and its neighbours'
+        just ahead would fill the view), and the frame's image lies over the map as opaque as
+        the slider says."""
         f = self.current
         if f is None or f.world_from_cam is None:
             return
+        self._leave_frame()
+        self.viewing = f
+        for layer in PATH_LAYERS:
+            for h in self.session._layers[layer]:
+                h.visible = False
         R, c = f.world_from_cam[:3, :3], f.world_from_cam[:3, 3]
+        self._arrived = False
         self.session.fly_to(c, c + R[:, 2], fov=float(2 * np.arctan(f.height / (2 * f.K[1, 1]))))
+        self._draw_overlay()
+
+    def _draw_overlay(self) -> None:
+        """The viewed frame's image, just in front of its camera and filling its view, with the
+        slider's opacity (none at 0)."""
+        for h in self._overlay:
+            h.remove()
+        self._overlay = []
+        f, alpha = self.viewing, float(self.overlay_opacity.value)
+        if f is None or alpha <= 0:
+            return
+        img = cv2.cvtColor(cv2.imread(str(f.image)), cv2.COLOR_BGR2RGB) if f.image.exists() else None
+        if img is None:
+            return
+        img = cv2.resize(img, (IMAGE_WIDTH, round(IMAGE_WIDTH * f.height / f.width)), interpolation=cv2.INTER_AREA)
+        rgba = np.dstack([img, np.full(img.shape[:2], round(255 * alpha), np.uint8)])
+        d = OVERLAY_DISTANCE_M  # in front of the map, behind the camera's near plane
+        R, c = f.world_from_cam[:3, :3], f.world_from_cam[:3, 3]
+        K = f.K
+        centre = c + R @ np.array([(f.width / 2 - K[0, 2]) / K[0, 0], (f.height / 2 - K[1, 2]) / K[1, 1], 1.0]) * d
+        self._overlay.append(self.session.client.scene.add_image(
+            "/frame-overlay", rgba, render_width=d * f.width / K[0, 0], render_height=d * f.height / K[1, 1],
+            format="png", cast_shadow=False, receive_shadow=False,
+            wxyz=viser.transforms.SO3.from_matrix(R).wxyz, position=tuple(centre)))  # viser: images in camera axes
+
+    def _camera_moved(self) -> None:
+        f = self.viewing
+        if f is None:
+            return
+        away = np.linalg.norm(np.asarray(self.session.client.camera.position) - f.world_from_cam[:3, 3]) > 0.05
+        if not self._arrived:  # the browser may still report where the camera was before it flew
+            self._arrived = not away
+        elif away:
+            self._leave_frame()
+
+    def _leave_frame(self) -> None:
+        """The camera left the frame it viewed from: the frustums and path show again (as their
+        switches say), the overlay goes."""
+        f, self.viewing = self.viewing, None
+        if f is not None:
+            for layer in PATH_LAYERS:
+                self.session._set_visible(layer)
+        self._draw_overlay()

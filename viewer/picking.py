@@ -27,6 +27,7 @@ class MeshPicker:
     def __init__(self, vertices: np.ndarray, faces: np.ndarray):
         self.vertices = np.asarray(vertices, np.float32)
         self.faces = np.asarray(faces, np.uint32)
+        self._used: np.ndarray | None = None  # the vertices faces use, found at the first near-miss
         self._scene = o3d.t.geometry.RaycastingScene()
         if len(self.faces):
             self._scene.add_triangles(o3d.core.Tensor(self.vertices), o3d.core.Tensor(self.faces))
@@ -46,6 +47,27 @@ class MeshPicker:
         tri = self.faces[int(ans["primitive_ids"].numpy()[0])]
         nearest = int(tri[np.argmin(np.linalg.norm(self.vertices[tri] - point, axis=1))])
         return Hit(point, nearest, t)
+
+    def cast_near(self, origin: np.ndarray, direction: np.ndarray, max_angle_deg: float) -> Hit | None:
+        """The first hit of the ray, or, when it misses, the mesh vertex nearest the camera among
+        those within ``max_angle_deg`` of the ray (a click just beside the surface); None when
+        there is none."""
+        hit = self.cast(origin, direction)
+        if hit is not None or not len(self.faces):
+            return hit
+        if self._used is None:
+            self._used = np.unique(self.faces)
+        o = np.asarray(origin, np.float64)
+        d = np.asarray(direction, np.float64)
+        d = d / max(np.linalg.norm(d), 1e-12)
+        rel = self.vertices[self._used].astype(np.float64) - o
+        along = rel @ d
+        off = np.linalg.norm(rel - along[:, None] * d, axis=1)
+        near = np.flatnonzero((along > 0) & (off <= along * np.tan(np.radians(max_angle_deg))))
+        if not len(near):
+            return None
+        k = near[np.argmin(along[near])]
+        return Hit(self.vertices[self._used[k]].astype(np.float64), int(self._used[k]), float(np.linalg.norm(rel[k])))
 
     def snap_path(self, points: np.ndarray, step_m: float, lift_m: float = 0.5) -> np.ndarray:
         """Densify a polyline to ``step_m`` and drop each sample onto the surface below it (a

@@ -25,7 +25,9 @@ from perception.labels import Label
 from reconstruction.fusion import MAP_LABELS
 from viewer.annotate import AnnotatePanel
 from viewer.compare import ComparePanel
-from viewer.inspector import Inspector
+from viewer.framing import frame_box
+from viewer.minimap import draw_views
+from viewer.inspector import Inspector, frustum_color
 from viewer.layers import (
     COLOR_MODES,
     LAYERS,
@@ -44,6 +46,16 @@ EXPORT_FACES = 500_000
 EXPORT_POINTS = 5_000_000
 #: Frames listed with thumbnails for a clicked map point (the others are counted).
 MAX_SEEN_LISTED = 8
+#: A click that misses the mesh snaps to the surface nearest its ray within this angle (degrees:
+#: about 15 pixels of a 60-degree view 800 pixels high).
+SNAP_DEG = 1.0
+#: The width (pixels, with its margin) of viser's control panel, which floats over the canvas's
+#: right side; the map is framed beside it.
+CONTROL_PANEL_PX = 400
+#: The minimap follows the camera this long after it moves (seconds).
+MINIMAP_DELAY_S = 0.4
+#: The share of the free part of the canvas that a framed map fills (its larger side).
+FRAME_FILL = 0.9
 
 
 class Session:
@@ -64,6 +76,12 @@ class Session:
         self._points_pick = np.zeros(0, np.int64)
         self._faces_shown = 0
         self._draw_lock = threading.Lock()
+        self._scale: list = []  # the grid, the scale bar and its label
+        self._failed: tuple[str, str] | None = None  # the site/version that last failed to open
+        self._minimap_lock = threading.Lock()
+        self._minimap_timer: threading.Timer | None = None
+        #: The last framing's (fov, aspect) and camera position (None: nothing framed yet).
+        self._framed: tuple[tuple[float, float], np.ndarray] | None = None
         gui = client.gui
         client.scene.set_up_direction("+z")
         # No shadows: a fixed "sun" casts nothing meaningful indoors, and each shadow cascade draws the whole
@@ -83,6 +101,7 @@ class Session:
             self.version = gui.add_dropdown("Version", versions.get(self.site.value, ["(none)"]))
             if viewer.initial[1] in self.version.options:
                 self.version.value = viewer.initial[1]
+            fit = gui.add_button("Fit view", icon=viser.Icon.MAXIMIZE, hint="The whole map, between the panels")
             with gui.add_folder("Layers"):
                 self.layer_on = {name: gui.add_checkbox(name, initial_value=name != "sparse points") for name in LAYERS}
                 self.color = gui.add_dropdown("Colour by", COLOR_MODES, initial_value="label")
@@ -94,6 +113,10 @@ class Session:
                                              max=5_000_000, step=1000)
                 self.legend = gui.add_html(legend_html(self.color.value))
                 self.info = gui.add_markdown("")
+            with gui.add_folder("Minimap"):
+                self.minimap = gui.add_image(np.full((120, 200, 3), 250, np.uint8), format="png")
+                gui.add_markdown("From above: the drive's path (orange), your view (magenta), the frame in the "
+                                 "inspector (yellow); the arrow points to the map's +y.")
             self.selection_folder = gui.add_folder("Selection")
             with self.selection_folder:
                 self.selection_md = gui.add_markdown("Click the map to see the frames that saw a point.")
@@ -132,7 +155,9 @@ class Session:
         for fmt, button in formats.items():
             button.on_click(lambda _, f=fmt: self.download(f))
         bcf.on_click(lambda _: self.download_bcf())
+        fit.on_click(lambda _: self.look_at_map())
         client.scene.on_click()(self._on_scene_click)
+        client.camera.on_update(lambda _: (self._camera_reported(), self.minimap_soon()))
         self.open_version()
 
     # -- versions -------------------------------------------------------------------------------
@@ -149,14 +174,20 @@ class Session:
             self.version.value = version
 
     def open_version(self) -> None:
-        """Load the chosen site/version and draw every layer (keeps the camera when reloading)."""
+        """Load the chosen site/version and draw every layer; frame it when it is another map
+        than the one shown (a reload of the same version keeps the camera). A version that
+        cannot be shown clears the scene and says so once."""
         site, version = self.site.value, self.version.value
         try:
             loaded = self.viewer.load(site, version)
         except MapreviewError as exc:
-            self.notify("Cannot open the map", str(exc), error=True)
+            self._clear_map(str(exc))
+            if self._failed != (site, version):  # a site switch asks twice (site, then its version)
+                self._failed = (site, version)
+                self.notify("Cannot open the map", str(exc), error=True)
             return
-        first = self.loaded is None
+        self._failed = None
+        moved = self.loaded is None or (self.loaded.view.site, self.loaded.view.version) != (site, version)
         self.loaded = loaded
         self.clear_selection()
         with self.client.atomic():
@@ -164,24 +195,87 @@ class Session:
             self._draw_cameras()
             self.annotate.refresh()
         self.inspector.refresh_frames()
-        if first:
+        if moved:
             self.look_at_map()
+        self.minimap_soon()
+
+    def _clear_map(self, why: str) -> None:
+        """Nothing shown: every layer, the selection, the frames and the grid go; ``why`` is said."""
+        with self._draw_lock:
+            self.loaded = None
+            self._picker_key = None
+            self.picker = _no_picker()
+            self.clear_selection()
+            for layer in LAYERS:
+                if layer != "annotations":  # the annotation panel's own
+                    self._replace(layer, [])
+            self._frustums = {}
+            for h in self._scale:
+                h.remove()
+            self._scale = []
+        self.annotate.drop_drawn()
+        self.inspector.clear()
+        self.info.content = f"**Nothing to show:** {why}"
+        self.minimap.image = np.full((120, 200, 3), 250, np.uint8)
 
     @property
     def shown_labels(self) -> set[Label]:
         return {lab for lab, box in self.labels_on.items() if box.value}
 
+    def free_region(self) -> tuple[float, float, float, float]:
+        """The part of the canvas the panels leave free: (left, top, right, bottom) fractions.
+        The inspector's dock narrows the canvas; the control panel floats over its right side."""
+        width = self.client.camera.image_width or 1280
+        right = CONTROL_PANEL_PX if CONTROL_PANEL_PX < 0.6 * width else 0  # a narrow window stacks the panels
+        return 0.0, 0.0, 1.0 - right / width, 1.0
+
+    def minimap_soon(self) -> None:
+        """Redraw the minimap within ``MINIMAP_DELAY_S`` (one redraw for a burst of camera moves)."""
+        with self._minimap_lock:
+            if self._minimap_timer is None:
+                self._minimap_timer = threading.Timer(MINIMAP_DELAY_S, self.draw_minimap)
+                self._minimap_timer.daemon = True
+                self._minimap_timer.start()
+
+    def draw_minimap(self) -> None:
+        """The floor plan with the camera path, this browser's view and the inspector's frame."""
+        with self._minimap_lock:
+            self._minimap_timer = None
+        lm = self.loaded
+        if lm is None:
+            return
+        cam = self.client.camera
+        frame = self.inspector.current
+        seen = None if frame is None or frame.world_from_cam is None else \
+            (frame.world_from_cam[:3, 3], frame.world_from_cam[:3, 2])
+        here = np.asarray(cam.position, float)
+        self.minimap.image = draw_views(lm.plan(float(self.cut.value)), (here, np.asarray(cam.look_at) - here),
+                                        seen, fov_rad=2 * float(np.arctan(np.tan(cam.fov / 2) * (cam.aspect if cam.image_height else 1.0))))
+
+    def _camera_reported(self) -> None:
+        """The browser reported its camera: frame the map again while the camera is where the
+        last framing put it but the canvas's shape is not what it assumed (a session's first
+        view, before the canvas's size was known; a resized window)."""
+        cam, framed = self.client.camera, self._framed
+        if framed is None or self.loaded is None or not cam.image_height:
+            return
+        lens, position = framed
+        if abs(lens[1] - float(cam.aspect)) > 1e-3 and \
+                np.linalg.norm(np.asarray(cam.position) - position) < 0.01 * (1 + np.linalg.norm(position)):
+            self.look_at_map()
+
     def look_at_map(self) -> None:
-        """An oblique view of the whole map, from its long side, 50 degrees down."""
+        """An oblique view of the whole map, from its long side, 50 degrees down, in the middle of
+        the canvas's free part (between the panels), filling most of it."""
+        if self.loaded is None:
+            return
+        cam = self.client.camera
+        lens = (float(cam.fov), float(cam.aspect) if cam.image_height else 16 / 9)
         lo, hi = self.loaded.bounds
-        centre = (lo + hi) / 2
-        size = hi - lo
-        long_axis = int(np.argmax(size[:2]))
-        side = np.zeros(3)
-        side[1 - long_axis] = -1.0
-        distance = 1.1 * float(max(size[:2].max(), 1.0))
-        position = centre + distance * (np.cos(np.radians(50)) * side + np.array([0, 0, np.sin(np.radians(50))]))
-        self.fly_to(position, centre)
+        top = np.r_[hi[:2], min(hi[2], float(self.cut.value))]  # what is shown: nothing above the cut
+        view = frame_box(lo, top, *lens, self.free_region(), fill=FRAME_FILL)
+        self._framed = (lens, view.position)
+        self.fly_to(view.position, view.look_at)
 
     # -- layers ---------------------------------------------------------------------------------
     def _replace(self, layer: str, handles: list) -> None:
@@ -263,15 +357,17 @@ class Session:
         length = nice_length(float(max(hi[0] - lo[0], hi[1] - lo[1])))
         start = np.array([lo[0], lo[1] - 0.1 * length, 0.0])
         bar = np.array([[start, start + [length, 0, 0]]])
-        self.client.scene.add_grid("/grid", width=float(hi[0] - lo[0]) + 2, height=float(hi[1] - lo[1]) + 2,
-                                   cell_size=0.5, section_size=1.0, plane="xy",
-                                   position=tuple(np.r_[(lo[:2] + hi[:2]) / 2, -0.002]))
-        self.client.scene.add_line_segments("/scale/bar", bar, (20, 20, 20), thickness=max(length / 40, 0.01))
+        scene = self.client.scene
         if self.loaded.view.metric:
             text = f"{length:g} m" if length >= 1 else f"{length * 100:g} cm"
         else:  # SfM units: no metres to show
             text = f"{length:g} units (unscaled)"
-        self.client.scene.add_label("/scale/label", text, position=tuple(start + [length / 2, -0.05 * length, 0]))
+        self._scale = [
+            scene.add_grid("/grid", width=float(hi[0] - lo[0]) + 2, height=float(hi[1] - lo[1]) + 2,
+                           cell_size=0.5, section_size=1.0, plane="xy",
+                           position=tuple(np.r_[(lo[:2] + hi[:2]) / 2, -0.002])),
+            scene.add_line_segments("/scale/bar", bar, (20, 20, 20), thickness=max(length / 40, 0.01)),
+            scene.add_label("/scale/label", text, position=tuple(start + [length / 2, -0.05 * length, 0]))]
 
     def _draw_cameras(self) -> None:
         """The camera path and one frustum (with its thumbnail) per registered frame."""
@@ -289,9 +385,7 @@ class Session:
         reviews = lm.reviews()
         for f in registered:
             fy = f.K[1, 1]
-            colour = (230, 60, 50) if f.obstacle else (40, 40, 40)
-            if reviews.get(f.idx, {}).get("verdict") == "false_positive":
-                colour = (240, 150, 0)
+            colour = frustum_color(f.obstacle, reviews.get(f.idx))
             h = scene.add_camera_frustum(
                 f"/cameras/frame-{f.idx}", fov=float(2 * np.arctan(f.height / (2 * fy))), aspect=f.width / f.height,
                 scale=lm.frustum_scale, color=colour, image=lm.thumbnail(f.idx), format="jpeg",
@@ -312,12 +406,17 @@ class Session:
     def _on_scene_click(self, event: viser.SceneClickEvent) -> None:
         if time.monotonic() - self._last_node_click < 0.3 or self.loaded is None:
             return  # the click opened a frame (its frustum was in front)
-        hit = self.picker.cast(np.asarray(event.ray_origin), np.asarray(event.ray_direction))
-        if self.annotate.drawing:
-            if hit is not None:
-                self.annotate.add_point(hit.point)
+        hit = self.picker.cast_near(np.asarray(event.ray_origin), np.asarray(event.ray_direction), SNAP_DEG)
+        if hit is None:
+            why = f"no surface shown within {SNAP_DEG:g}° of the click; click on the mesh (or show more labels)"
+            if self.annotate.drawing:
+                self.notify("No point placed: the click missed the map", why[0].upper() + why[1:] + ".")
+            else:
+                self.selection_md.content = f"The click missed the map: {why}."
             return
-        if hit is not None:
+        if self.annotate.drawing:
+            self.annotate.add_point(hit.point)
+        else:
             self.select(hit.point)
 
     def clear_selection(self) -> None:

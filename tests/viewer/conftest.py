@@ -165,9 +165,9 @@ class Ui:
 
     def fill(self, label: str, text: str) -> None:
         """Type into the text field of the row labelled ``label`` (viser's text labels are not
-        linked to their inputs)."""
+        linked to their inputs; a slider's is the number box beside it)."""
         field = self.page.locator(f"xpath=//*[normalize-space(text())='{label}']/ancestor::div"
-                                  "[contains(@class, 'mantine-Flex-root')][1]//*[self::input or self::textarea]").first
+                                  "[contains(@class, 'mantine-Flex-root')][1]//*[self::input[not(@type='hidden')] or self::textarea]").first
         field.fill(text)
         field.press("Tab")
 

@@ -8,6 +8,7 @@ The tests run in order on one server (each step's screenshot is in the screensho
 from __future__ import annotations
 
 import io
+import json
 import zipfile
 
 import numpy as np
@@ -16,7 +17,7 @@ import trimesh
 from conftest import wait_for
 
 from backend.review import Annotation, list_annotations, save_annotation
-from perception.labels import Label
+from perception.labels import LABEL_COLORS, Label
 
 pytestmark = pytest.mark.slow
 
@@ -26,14 +27,46 @@ def ui(ui_factory):
     return ui_factory()
 
 
+def _map_box(img: np.ndarray) -> tuple[int, int, int, int] | None:
+    """(x0, y0, x1, y1) of the pixels in the floor, wall or obstacle colour, None when none are."""
+    colours = np.array([LABEL_COLORS[lab] for lab in (Label.FLOOR, Label.WALL, Label.OBSTACLE)])
+    near = np.abs(img[:, :, None, :].astype(int) - colours[None, None]).max(axis=3).min(axis=2) < 45
+    ys, xs = np.nonzero(near)
+    if len(xs) < 200:
+        return None
+    # The 0.5th..99.5th percentiles: a stray frustum or speck does not make the box.
+    x0, x1 = np.percentile(xs, [0.5, 99.5])
+    y0, y1 = np.percentile(ys, [0.5, 99.5])
+    return int(x0), int(y0), int(x1), int(y1)
+
+
+def _assert_framed(img: np.ndarray) -> None:
+    """The map lies inside the canvas's free part (``img``: the canvas left of the control panel)
+    and its box covers at least 30 % of it."""
+    box = _map_box(img)
+    assert box is not None, "no map on the canvas"
+    x0, y0, x1, y1 = box
+    h, w = img.shape[:2]
+    assert x0 > 2 and y0 > 2 and x1 < w - 3 and y1 < h - 3, f"the map {box} runs off the free area ({w} x {h})"
+    assert (x1 - x0) * (y1 - y0) >= 0.3 * w * h, f"the map {box} covers too little of the free area ({w} x {h})"
+
+
 def test_page_shows_the_map_in_a_3d_canvas(ui):
     ui.settle(4)
     img = ui.canvas_pixels("01-map")
     # A map, not a blank canvas: many colours, the label colours among them.
     assert img.std() > 20 and len(np.unique(img.reshape(-1, 3) // 16, axis=0)) > 50
-    floor_green = np.all(np.abs(img.astype(int) - (60, 180, 75)) < 40, axis=2).mean()
+    floor_green = np.all(np.abs(img.astype(int) - LABEL_COLORS[Label.FLOOR]) < 40, axis=2).mean()
     assert floor_green > 0.01
     assert ui.session.loaded.view.site == "demo" and ui.session.loaded.view.version == "v1"
+    _assert_framed(img)  # framed between the panels on load
+    # The minimap: the floor plan, the drive's path and this browser's view on it.
+    from viewer.minimap import CAMERA_COLOR, PATH_COLOR
+
+    wait_for(lambda: ui.session.minimap.image.shape[0] > 150, 10, "the minimap")
+    plan = ui.session.minimap.image
+    assert np.all(plan == CAMERA_COLOR, axis=2).any() and np.all(plan == PATH_COLOR, axis=2).sum() > 50
+    assert ui.page.get_by_text("Minimap", exact=True).is_visible()
 
 
 def test_toggling_layers_changes_the_scene(ui):
@@ -71,7 +104,9 @@ def _view_frustum(ui, idx):
 
 
 def test_a_frustum_click_opens_the_frame_in_the_inspector(ui):
+    before = ui.session.minimap.image
     _view_frustum(ui, 20)
+    wait_for(lambda: not np.array_equal(ui.session.minimap.image, before), 10, "the minimap following the camera")
     ui.canvas_pixels("04-behind-frame-20")
     ui.click_canvas(0.5, 0.5)
     wait_for(lambda: ui.session.inspector.current is not None and ui.session.inspector.current.idx == 20,
@@ -80,6 +115,7 @@ def test_a_frustum_click_opens_the_frame_in_the_inspector(ui):
     ui.page.screenshot(path=str(ui.shots / "05-frame-20-inspector.png"))
     assert ui.page.get_by_text("Frame 20 ·").is_visible()
     assert ui.page.get_by_role("cell", name="gap", exact=True).is_visible()
+    assert ui.page.get_by_text("fused VP", exact=True).is_visible()  # the overlay's legend, beside the image
     # Each boundary says which side of it is "obstacle" (the paper's dispersion boundary here).
     assert ui.page.get_by_role("cell", name="x > 1.510", exact=True).is_visible()
     # Inside the drive the depth module counted the drive's 3D points, and says so.
@@ -94,16 +130,54 @@ def test_next_steps_to_the_following_frame(ui):
     ui.page.screenshot(path=str(ui.shots / "06-frame-21.png"))
 
 
-def test_a_false_positive_review_is_stored(ui, viewer_ws):
+def _step_to(ui, want_obstacle: bool) -> int:
+    """Step (next ▶) from the current frame to the next perceived frame whose verdict is ``want_obstacle``."""
+    for _ in range(len(ui.session.loaded.view.frames)):
+        f = ui.session.inspector.current
+        if "fused" in f.verdicts and f.obstacle == want_obstacle:
+            return f.idx
+        ui.button("next ▶").click()
+        wait_for(lambda i=f.idx: ui.session.inspector.current.idx != i, 10, "the next frame")
+    raise AssertionError(f"no {'obstacle' if want_obstacle else 'free'} frame after frame 21")
+
+
+def test_triage_offers_the_reviews_that_fit_the_verdict(ui, viewer_ws, tmp_path):
+    from backend.cli import main
     from backend.review import latest_reviews
 
+    # An obstacle frame offers "false positive", not "missed obstacle".
+    fp = _step_to(ui, True)
+    wait_for(lambda: ui.page.get_by_text(f"Frame {fp} ·").is_visible(), 10, f"frame {fp}'s details in the page")
+    assert ui.button("false positive").is_visible() and ui.page.get_by_role("button", name="missed obstacle").count() == 0
     ui.button("false positive").click()
-    review = wait_for(lambda: latest_reviews(viewer_ws, "demo", "v1").get(21), 10, "the review in the store")
-    assert review["verdict"] == "false_positive" and review["author"] == "tester"
+    review = wait_for(lambda: latest_reviews(viewer_ws, "demo", "v1").get(fp), 10, "the review in the store")
+    assert review["verdict"] == "false_positive" and review["author"] == "tester" and review["obstacle"] is False
     wait_for(lambda: ui.page.get_by_text("Reviewed false positive by tester").is_visible(), 10, "the review shown")
     ui.page.screenshot(path=str(ui.shots / "07-false-positive.png"))
+    # A free frame offers "missed obstacle", not "false positive".
+    fn = _step_to(ui, False)
+    wait_for(lambda: ui.button("missed obstacle").is_visible(), 10, "the free frame's reviews")
+    assert ui.page.get_by_role("button", name="false positive").count() == 0
+    assert ui.button("correctly free").is_visible() and ui.button("wrong label").is_visible()
+    ui.button("missed obstacle").click()
+    review = wait_for(lambda: latest_reviews(viewer_ws, "demo", "v1").get(fn), 10, "the second review")
+    assert review["verdict"] == "false_negative" and review["obstacle"] is True
+    wait_for(lambda: ui.page.get_by_text("Reviewed missed obstacle by tester").is_visible(), 10, "the review shown")
+    ui.page.screenshot(path=str(ui.shots / "07b-missed-obstacle.png"))
+    # The frame list filters by each review; the reviews are a benchmark of the site's own.
+    ui.choose("Frames", "missed obstacles")
+    wait_for(lambda: [f.idx for f in ui.session.inspector.frames] == [fn], 10, "the missed-obstacle filter")
     ui.choose("Frames", "false positives")
-    wait_for(lambda: [f.idx for f in ui.session.inspector.frames] == [21], 10, "the false-positive filter")
+    wait_for(lambda: [f.idx for f in ui.session.inspector.frames] == [fp], 10, "the false-positive filter")
+    out = tmp_path / "reviews.json"
+    assert main(["--workspace", str(viewer_ws.root), "eval", "obstacles", "--from-reviews", "demo", "v1",
+                 "--json", str(out)]) == 0
+    scored = json.loads(out.read_text())
+    view = ui.session.loaded.view
+    assert scored["dataset"] == "reviews of demo/v1" and scored["frames"] == 2
+    assert {r["image"]: r["obstacle"] for r in scored["per_image"]} == {view.frame(fp).image.name: False,
+                                                                       view.frame(fn).image.name: True}
+    assert scored["always_obstacle"]["recall"] == 1.0 and scored["always_obstacle"]["precision"] == 0.5
 
 
 def _floor_spots(ui, n):
@@ -237,3 +311,109 @@ def test_downloads_follow_the_label_filter_and_load_in_their_libraries(ui, tmp_p
     assert len(model.by_type("IfcSlab")) >= 1 and not model.by_type("IfcWall")
     assert not model.by_type("IfcBuildingElementProxy")
     assert ifcopenshell.util.element.get_psets(model.by_type("IfcSlab")[0])["Mapreview_Map"]["Label"] == "floor"
+
+
+def _label_share(img: np.ndarray) -> float:
+    """The share of ``img``'s pixels in the floor, wall or obstacle colour (the map, coloured by label)."""
+    colours = np.array([LABEL_COLORS[lab] for lab in (Label.FLOOR, Label.WALL, Label.OBSTACLE)])
+    return float((np.abs(img[:, :, None, :].astype(int) - colours[None, None]).max(axis=3).min(axis=2) < 45).mean())
+
+
+def _view_centre(ui, name: str) -> np.ndarray:
+    """The 40 x 40 pixels at the middle of the camera's view (the canvas's centre), saved as NAME.png."""
+    import cv2
+
+    path = ui.shots / f"{name}.png"
+    ui.page.screenshot(path=str(path))
+    img = cv2.imread(str(path))[:, :, ::-1]
+    box = ui.canvas_box()
+    cx, cy = int(box["x"] + box["width"] / 2), int(box["y"] + box["height"] / 2)
+    return img[cy - 20:cy + 20, cx - 20:cx + 20]
+
+
+def test_view_from_a_frame_shows_the_map_and_the_frame_over_it(ui):
+    ui.page.get_by_role("tab", name="Map").click()
+    for lab, box in ui.session.labels_on.items():  # the download test left the floor alone
+        if not box.value:
+            ui.checkbox(f"show {lab.name.lower()}").click()
+    wait_for(lambda: len(ui.session.shown_labels) == 4, 10, "every label shown again")
+    ui.choose("Frames", "all frames")
+    insp = ui.session.inspector
+    while not insp.current.registered or insp.current.idx < 10:
+        ui.button("next ▶").click()
+        ui.page.wait_for_timeout(300)
+    idx = insp.current.idx
+    ui.button("View from this frame").click()
+    centre = insp.current.world_from_cam[:3, 3]
+    wait_for(lambda: np.linalg.norm(np.asarray(ui.session.client.camera.position) - centre) < 0.01, 10,
+             "the camera at the frame")
+    ui.settle(2)
+    # Its own frustum and its neighbours' just ahead would fill the view: they hide, as does the path.
+    assert not any(h.visible for h in ui.session._frustums.values())
+    mid = _view_centre(ui, "13-view-from-frame")
+    assert _label_share(mid) > 0.8  # the map, not the frustum's picture of the frame
+    # The frame over the map, opaque: the image centre is the frame's picture, no label colours.
+    ui.fill("Frame over the map", "1")
+    wait_for(lambda: insp._overlay, 10, "the frame's image over the map")
+    ui.settle(2)
+    over = _view_centre(ui, "14-frame-over-the-map")
+    assert _label_share(over) < 0.2
+    # Leaving the frame brings its frustum back and drops the overlay.
+    ui.session.look_at_map()
+    wait_for(lambda: ui.session._frustums[idx].visible and not insp._overlay, 10, "the frustum back")
+    ui.fill("Frame over the map", "0")
+
+
+def test_a_drawing_click_beside_the_map_snaps_and_one_that_misses_says_so(ui):
+    ui.page.get_by_role("tab", name="Annotate").click()
+    ui.choose("Tool", "polyline")
+    wait_for(lambda: ui.session.annotate.drawing and not ui.session.annotate.points, 5, "a new polyline")
+    ui.session.look_at_map()
+    ui.settle(2)
+    picker, snap, miss = ui.session.picker, None, None
+    for fy in np.linspace(0.45, 0.95, 21):  # below the browser's "software WebGL" notice and ours
+        for fx in np.linspace(0.05, 0.45, 17):  # left of the control panel
+            o, d = ui.ray(fx, fy)
+            if picker.cast(o, d) is not None:
+                continue
+            near = picker.cast_near(o, d, 1.0)
+            if near is not None and snap is None and picker.cast_near(o, d, 0.3) is None:
+                snap = (fx, fy, near.point)
+            if near is None and picker.cast_near(o, d, 3.0) is None and miss is None:
+                miss = (fx, fy)
+    assert snap is not None and miss is not None
+    ui.click_canvas(snap[0], snap[1])
+    wait_for(lambda: len(ui.session.annotate.points) == 1, 10, "the snapped point")
+    # It snapped to a surface point within the 1-degree cone (a few centimetres here).
+    assert np.linalg.norm(ui.session.annotate.points[0] - snap[2]) < 0.05
+    ui.click_canvas(*miss)
+    wait_for(lambda: ui.page.get_by_text("No point placed: the click missed the map").count() >= 1, 10,
+             "the missed click's message")
+    assert len(ui.session.annotate.points) == 1  # nothing added
+    ui.page.screenshot(path=str(ui.shots / "15-missed-click.png"))
+    ui.choose("Tool", "off")
+
+
+def test_a_site_without_a_map_shows_one_message_and_no_stale_map(ui_factory, viewer_ws, tmp_path):
+    import shutil
+
+    from backend.cli import main
+
+    frames = sorted((viewer_ws.version_dir("demo", "v1")).glob("frames-*/*.png"))[:5]
+    for f in frames:
+        shutil.copy(f, tmp_path / f.name)
+    assert main(["--workspace", str(viewer_ws.root), "ingest", "bare", "v1", str(tmp_path)]) == 0
+    other = ui_factory()  # a new browser lists the new site
+    other.settle(3)
+    _assert_framed(other.canvas_pixels("16-before-the-site-switch"))
+    other.choose("Site", "bare")
+    wait_for(lambda: other.session.loaded is None, 20, "the bare site")
+    other.settle(3)
+    assert other.page.get_by_text("Cannot open the map").count() == 1  # one message, not two
+    assert other.page.get_by_text("mapreview process bare v1").count() >= 1  # what to run
+    img = other.canvas_pixels("17-site-without-a-map")
+    assert _map_box(img) is None  # the previous site's map is gone
+    other.choose("Site", "demo")
+    wait_for(lambda: other.session.loaded is not None and other.session.loaded.view.site == "demo", 60, "demo again")
+    other.settle(4)
+    _assert_framed(other.canvas_pixels("18-after-the-site-switch"))

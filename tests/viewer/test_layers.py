@@ -10,7 +10,7 @@ from backend.lod import decimate, simplify_mesh
 from backend.mapview import FrameInfo
 from perception.labels import LABEL_COLORS, Label
 from viewer.annotate import smooth_stroke
-from viewer.inspector import frame_filter
+from viewer.inspector import FRUSTUM_COLORS, frame_filter, frustum_color
 from viewer.layers import nice_length, vertex_colors
 from viewer.picking import MeshPicker, project
 
@@ -83,7 +83,14 @@ def test_project_and_the_frame_filters():
     pick = lambda name, reviews={}: [f.idx for f in frame_filter(name, frames, reviews)]
     assert pick("all frames") == [0, 1, 2] and pick("obstacle verdict") == [0]
     assert pick("modules disagree") == [1] and pick("unregistered") == [2]
-    assert pick("false positives", {0: {"verdict": "false_positive"}, 1: {"verdict": "true_positive"}}) == [0]
+    reviews = {0: {"verdict": "false_positive"}, 1: {"verdict": "false_negative"}, 2: {"verdict": "wrong_label"}}
+    assert pick("false positives", reviews) == [0] and pick("missed obstacles", reviews) == [1]
+    assert pick("wrong labels", reviews) == [2] and pick("reviewed", reviews | {2: {}}) == [0, 1, 2]
+    assert pick("reviewed", {1: {"verdict": "true_negative"}}) == [1]
+    assert frustum_color(True, None) == FRUSTUM_COLORS["obstacle"] and frustum_color(False, {}) == FRUSTUM_COLORS["free"]
+    assert frustum_color(True, reviews[0]) == FRUSTUM_COLORS["false_positive"]
+    assert frustum_color(False, reviews[1]) == FRUSTUM_COLORS["false_negative"]
+    assert frustum_color(True, {"verdict": "true_positive"}) == FRUSTUM_COLORS["obstacle"]
 
 
 def test_smooth_stroke_and_nice_lengths():
@@ -92,3 +99,28 @@ def test_smooth_stroke_and_nice_lengths():
     assert np.allclose(smooth[0], stroke[0]) and np.allclose(smooth[-1], stroke[-1])
     assert len(smooth) > 3 and np.linalg.norm(smooth - [1, 0, 0], axis=1).min() > 0.1  # the corner is cut
     assert [nice_length(e) for e in (0.3, 4, 12, 70)] == [0.05, 0.5, 2.0, 10.0]
+
+
+def test_the_label_colours_stay_apart_for_colour_blind_eyes():
+    import itertools
+
+    import cv2
+
+    # Machado, Oliveira and Fernandes 2009, severity 1 (linear RGB).
+    sims = [np.eye(3),
+            np.array([[0.367322, 0.860646, -0.227968], [0.280085, 0.672501, 0.047413], [-0.011820, 0.042940, 0.968881]]),
+            np.array([[0.152286, 1.052583, -0.204868], [0.114503, 0.786281, 0.099216], [-0.003882, -0.048116, 1.051998]]),
+            np.array([[1.255528, -0.076749, -0.178779], [-0.078411, 0.930809, 0.147602], [0.004733, 0.691367, 0.303900]])]
+
+    def seen(rgb, m):
+        c = np.asarray(rgb, float) / 255
+        lin = np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+        out = np.clip(m @ lin, 0, 1)
+        s = 255 * np.where(out <= 0.0031308, 12.92 * out, 1.055 * out ** (1 / 2.4) - 0.055)
+        lab = cv2.cvtColor(np.uint8([[np.round(s)]]), cv2.COLOR_RGB2LAB)[0, 0].astype(float)
+        return lab * [100 / 255, 1, 1]
+
+    shown = (Label.FLOOR, Label.WALL, Label.OBSTACLE, Label.OTHER)
+    for m in sims:
+        for a, b in itertools.combinations(shown, 2):
+            assert np.linalg.norm(seen(LABEL_COLORS[a], m) - seen(LABEL_COLORS[b], m)) >= 30, (a, b)
