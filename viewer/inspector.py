@@ -32,12 +32,6 @@ VERDICT_NAMES = {"true_positive": "true positive", "false_positive": "false posi
 #: Frustum colours (RGB): obstacle / free verdicts, and the reviews that say the verdict is wrong.
 FRUSTUM_COLORS = {"obstacle": LABEL_COLORS[Label.OBSTACLE], "free": (40, 40, 40), "false_positive": (240, 150, 0),
                   "false_negative": (150, 60, 210)}
-
-
-def frustum_color(obstacle: bool, review: dict | None) -> tuple[int, int, int]:
-    """A frame's frustum colour: its verdict's, or its review's where that says the verdict is wrong."""
-    verdict = (review or {}).get("verdict")
-    return FRUSTUM_COLORS.get(verdict) or FRUSTUM_COLORS["obstacle" if obstacle else "free"]
 #: Width (pixels) of the image the inspector shows, and of its panel (docked left).
 IMAGE_WIDTH = 480
 PANEL_WIDTH = IMAGE_WIDTH + 40
@@ -45,6 +39,12 @@ PANEL_WIDTH = IMAGE_WIDTH + 40
 PATH_LAYERS = ("frustums", "camera path")
 #: The frame's image over the map lies this far in front of its camera (metres).
 OVERLAY_DISTANCE_M = 0.05
+
+
+def frustum_color(obstacle: bool, review: dict | None) -> tuple[int, int, int]:
+    """A frame's frustum colour: its verdict's, or its review's where that says the verdict is wrong."""
+    verdict = (review or {}).get("verdict")
+    return FRUSTUM_COLORS.get(verdict) or FRUSTUM_COLORS["obstacle" if obstacle else "free"]
 
 
 def frame_filter(name: str, frames: list[FrameInfo], reviews: dict[int, dict]) -> list[FrameInfo]:
@@ -280,7 +280,7 @@ class Inspector:
             return
         img = cv2.resize(img, (IMAGE_WIDTH, round(IMAGE_WIDTH * f.height / f.width)), interpolation=cv2.INTER_AREA)
         rgba = np.dstack([img, np.full(img.shape[:2], round(255 * alpha), np.uint8)])
-        d = OVERLAY_DISTANCE_M  # in front of the map, behind the camera's near plane
+        d = OVERLAY_DISTANCE_M  # in front of the map, beyond the camera's near plane
         R, c = f.world_from_cam[:3, :3], f.world_from_cam[:3, 3]
         K = f.K
         centre = c + R @ np.array([(f.width / 2 - K[0, 2]) / K[0, 0], (f.height / 2 - K[1, 2]) / K[1, 1], 1.0]) * d

@@ -26,7 +26,6 @@ from reconstruction.fusion import MAP_LABELS
 from viewer.annotate import AnnotatePanel
 from viewer.compare import ComparePanel
 from viewer.framing import frame_box
-from viewer.minimap import draw_views
 from viewer.inspector import Inspector, frustum_color
 from viewer.layers import (
     COLOR_MODES,
@@ -35,6 +34,7 @@ from viewer.layers import (
     nice_length,
     vertex_colors,
 )
+from viewer.minimap import draw_views
 from viewer.picking import MeshPicker
 
 if TYPE_CHECKING:
@@ -249,8 +249,9 @@ class Session:
         seen = None if frame is None or frame.world_from_cam is None else \
             (frame.world_from_cam[:3, 3], frame.world_from_cam[:3, 2])
         here = np.asarray(cam.position, float)
-        self.minimap.image = draw_views(lm.plan(float(self.cut.value)), (here, np.asarray(cam.look_at) - here),
-                                        seen, fov_rad=2 * float(np.arctan(np.tan(cam.fov / 2) * (cam.aspect if cam.image_height else 1.0))))
+        aspect = cam.aspect if cam.image_height else 1.0
+        self.minimap.image = draw_views(lm.plan(float(self.cut.value)), (here, np.asarray(cam.look_at) - here), seen,
+                                        fov_rad=2 * float(np.arctan(np.tan(cam.fov / 2) * aspect)))  # horizontal
 
     def _camera_reported(self) -> None:
         """The browser reported its camera: frame the map again while the camera is where the
@@ -265,8 +266,8 @@ class Session:
             self.look_at_map()
 
     def look_at_map(self) -> None:
-        """An oblique view of the whole map, from its long side, 50 degrees down, in the middle of
-        the canvas's free part (between the panels), filling most of it."""
+        """An oblique view of the whole map (below the cut), 50 degrees down, in the middle of the
+        canvas's free part (between the panels), filling most of it (:func:`viewer.framing.frame_box`)."""
         if self.loaded is None:
             return
         cam = self.client.camera
