@@ -143,10 +143,9 @@ def cmd_export(args: argparse.Namespace) -> int:
                          overwrite=args.force)
         print(out)
         return 0
-    from tqdm import tqdm
+    from backend.progress import progress_bar
 
-    with tqdm(total=100, desc=f"export {args.format}", unit="%", disable=None, leave=False,
-              bar_format="{desc}: {percentage:3.0f}%|{bar}| {postfix}") as bar:
+    with progress_bar(100, f"export {args.format}", "%", bar_format="{desc}: {percentage:3.0f}%|{bar}| {postfix}") as bar:
         def progress(step: str, fraction: float) -> None:
             bar.n = round(100 * fraction)
             bar.set_postfix_str(step)
@@ -276,14 +275,13 @@ def cmd_eval(args: argparse.Namespace) -> int:
             Path(args.json).write_text(json.dumps(result, indent=1))
         return 0
     if args.kind != "poses":
-        from tqdm import tqdm
-
         from backend import evaluate_perception as ep
+        from backend.progress import progress_bar
 
         run, fmt = {"floor": (ep.eval_floor, ep.format_floor), "freespace": (ep.eval_freespace, ep.format_freespace),
                     "vp": (ep.eval_vp, ep.format_vp),
                     "obstacles": (ep.eval_obstacles, ep.format_obstacles)}[args.kind]
-        with tqdm(desc=f"eval {args.kind}", unit="image", leave=False) as bar:
+        with progress_bar(None, f"eval {args.kind}", "image") as bar:
             def progress(done: int, total: int) -> None:
                 bar.total = total
                 bar.update(done - bar.n)

@@ -26,6 +26,7 @@ import duckdb
 from tqdm import tqdm
 
 from backend.errors import MapreviewError
+from backend.progress import progress_bar
 from backend.store import Store, utcnow
 from backend.workspace import Workspace
 
@@ -72,9 +73,8 @@ class StageContext:
         return self.workspace.version_dir(self.site, self.version)
 
     def progress(self, total: int | None, desc: str, unit: str = "frame") -> tqdm:
-        """A terminal progress bar (silent when stderr is not a terminal)."""
-        return tqdm(total=total, desc=f"{self.site}/{self.version} {desc}", unit=unit, disable=None,
-                    dynamic_ncols=True, leave=False)
+        """The stage's progress (a bar on a terminal, plain lines in a log: :mod:`backend.progress`)."""
+        return progress_bar(total, f"{self.site}/{self.version} {desc}", unit)
 
     def note(self, message: str) -> None:
         self.notes.append(message)
