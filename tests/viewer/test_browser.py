@@ -384,8 +384,14 @@ def test_a_drawing_click_beside_the_map_snaps_and_one_that_misses_says_so(ui):
     assert snap is not None and miss is not None
     ui.click_canvas(snap[0], snap[1])
     wait_for(lambda: len(ui.session.annotate.points) == 1, 10, "the snapped point")
-    # It snapped to a surface point within the 1-degree cone (a few centimetres here).
-    assert np.linalg.norm(ui.session.annotate.points[0] - snap[2]) < 0.05
+    # It snapped to a vertex of the shown surface within the 1-degree cone around the click's
+    # ray (the browser's ray differs from ours by its pixel rounding: at an edge the nearest
+    # vertex in the cone can be another).
+    placed = ui.session.annotate.points[0]
+    assert np.linalg.norm(picker.vertices - placed, axis=1).min() < 1e-4
+    o, d = ui.ray(snap[0], snap[1])
+    angle = np.degrees(np.arccos(np.clip((placed - o) @ d / np.linalg.norm(placed - o), -1, 1)))
+    assert angle <= 1.3
     ui.click_canvas(*miss)
     wait_for(lambda: ui.page.get_by_text("No point placed: the click missed the map").count() >= 1, 10,
              "the missed click's message")
