@@ -212,7 +212,10 @@ def _extract(ctx: StageContext, source: Path, kind: str, staging: Path) -> tuple
     for leftover in staging.glob("w*.png"):
         leftover.unlink()
     for s in skipped:
-        ctx.note(f"{source.name if kind == 'video' else source}: skipped {s.name}: {s.reason}")
+        if kind == "video" and s.name == source.name:  # of the video itself (no frame rate, ends early)
+            ctx.note(f"{source.name}: {s.reason}")
+        else:
+            ctx.note(f"{source.name if kind == 'video' else source}: skipped {s.name}: {s.reason}")
     return kept, skipped, extra
 
 

@@ -157,6 +157,10 @@ def _check_one_size(folder: Path, candidates: list[Candidate]) -> None:
             f"odd images out, or ingest them as another version")
 
 
+#: A video that decodes fewer than this share of the frames its container announces ends early.
+VIDEO_ENDS_EARLY = 0.95
+
+
 def scan_video(path: Path, fps: float, skipped: list[Skipped],
                progress: Callable[[int], None] | None = None) -> Iterator[Candidate]:
     """Decode a video and yield the sharpest frame of each ``1 / fps`` window as it closes.
@@ -175,9 +179,12 @@ def scan_video(path: Path, fps: float, skipped: list[Skipped],
         video_fps = 30.0
         skipped.append(Skipped(path.name, "the video has no frame rate; assumed 30 fps for timestamps"))
     window = max(1, int(round(video_fps / fps))) if fps > 0 else 1
+    announced = int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)  # the container's word (0: it says none)
     best: Candidate | None = None
+    decoded = 0
     try:
         for n, frame in enumerate(_read_frames(cap)):
+            decoded = n + 1
             if best is not None and n % window == 0:
                 yield best
                 best = None
@@ -191,6 +198,10 @@ def scan_video(path: Path, fps: float, skipped: list[Skipped],
         cap.release()
     if best is None:
         raise FrameSourceError(f"{path}: no frame could be decoded (corrupt video or unsupported codec)")
+    if announced > 0 and decoded < VIDEO_ENDS_EARLY * announced:
+        skipped.append(Skipped(path.name, f"the video ends early: {decoded} of the {announced} frames its header "
+                                          f"announces decoded ({decoded / video_fps:.1f} of {announced / video_fps:.1f} s;"
+                                          " a truncated or damaged file?)"))
     yield best
 
 

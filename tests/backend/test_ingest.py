@@ -224,3 +224,19 @@ def test_invalid_names_are_refused(tmp_path, capsys):
     src = _folder(tmp_path / "a", 2)
     assert _ingest(tmp_path / "ws", "../etc", "v1", str(src)) == 2
     assert "invalid site name '../etc'" in capsys.readouterr().err
+
+
+def test_a_truncated_video_is_ingested_with_a_note_that_it_ends_early(tmp_path, capsys):
+    # The first 30 % of a 96-frame video: its header still announces 96 frames, 29-30 decode.
+    whole = _video(tmp_path / "whole.avi", 96).read_bytes()
+    src = tmp_path / "drive.avi"
+    src.write_bytes(whole[: int(0.3 * len(whole))])
+    ws = tmp_path / "ws"
+    assert _ingest(ws, "s", "v1", str(src), "--fps", "0") == 0
+    err = capsys.readouterr().err
+    n = len(_frames(ws))
+    assert 25 <= n <= 30
+    assert f"drive.avi: the video ends early: {n} of the 96 frames its header announces decoded" in err
+    # A whole video says nothing of the kind.
+    assert _ingest(tmp_path / "ws2", "s", "v1", str(tmp_path / "whole.avi"), "--fps", "0") == 0
+    assert "ends early" not in capsys.readouterr().err
