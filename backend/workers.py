@@ -7,6 +7,8 @@ Each worker runs one thread of OpenCV and of the BLAS / OpenMP pools (threadpool
 processes on two cores, each with two BLAS threads spinning for work, made the perceive stage
 20 % slower.
 
+Workers die with the process that spawned them (Linux's parent-death signal), killed or not.
+
 A worker's initializer that raises (a model file missing or unreadable) would break the pool
 with no message but a worker's traceback; its exception is kept instead and raised by every
 job, so the caller gets the error itself, as it would from one process.
@@ -14,8 +16,11 @@ job, so the caller gets the error itself, as it would from one process.
 
 from __future__ import annotations
 
+import ctypes
 import multiprocessing
 import os
+import signal
+import sys
 from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 from functools import partial
@@ -25,11 +30,26 @@ import cv2
 from threadpoolctl import threadpool_limits
 
 _SPAWN = multiprocessing.get_context("spawn")
+_PR_SET_PDEATHSIG = 1  #: prctl(2)
 _init_error: Exception | None = None  #: what this worker's initializer raised
 
 
-def _single_threaded(init: Callable[..., None] | None, args: tuple) -> None:
+def _die_with_parent(parent: int) -> None:
+    """Linux: the kernel kills this worker when the process that spawned it dies, even by
+    SIGKILL (which runs no clean-up): a killed ``process`` leaves no workers computing on."""
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != parent:  # it died before the request took effect
+        os._exit(1)
+
+
+def _single_threaded(parent: int, init: Callable[..., None] | None, args: tuple) -> None:
     global _init_error
+    _die_with_parent(parent)
     cv2.setNumThreads(1)  # one process per core already
     threadpool_limits(1)
     if init is not None:
@@ -60,7 +80,7 @@ def process_map(fn: Callable[[Any], Any], jobs: list, workers: int = 0,
         pool = None
     else:
         pool = ProcessPoolExecutor(workers, mp_context=_SPAWN, initializer=_single_threaded,
-                                   initargs=(initializer, initargs))
+                                   initargs=(os.getpid(), initializer, initargs))
         results = pool.map(partial(_job, fn), jobs)
     try:
         for i, r in enumerate(results):

@@ -74,3 +74,43 @@ def test_kill_during_ingest_keeps_the_previous_frames(tmp_path):
     after = _frames(ws)
     assert len(after) == 34 and after[0][2] != before[0][2]  # 400 frames at 24 fps = 16.7 s, at 2 fps
     assert [p.name for p in vdir.iterdir()] == [after[0][1].split("/")[0]]
+
+
+def _children(pid: int) -> list[int]:
+    """The processes whose parent is ``pid`` (Linux /proc)."""
+    out = []
+    for p in Path("/proc").iterdir():
+        if p.name.isdigit():
+            try:
+                stat = (p / "stat").read_text()
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+                out.append(int(p.name))
+    return out
+
+
+def test_workers_die_with_a_killed_parent(tmp_path):
+    # A parent running slow jobs on two spawned workers is killed with SIGKILL (no clean-up runs).
+    code = ("import time\n"
+            "from backend.workers import process_map\n"
+            "list(process_map(time.sleep, [60, 60, 60, 60], workers=2))\n")
+    parent = subprocess.Popen([sys.executable, "-c", code], cwd=Path(__file__).parents[2])
+    try:
+        def workers() -> list[int]:  # the pool's workers (spawn_main), not its resource tracker
+            return [c for c in _children(parent.pid)
+                    if b"spawn_main" in Path(f"/proc/{c}/cmdline").read_bytes()]
+        deadline = time.monotonic() + 60
+        while len(workers()) < 2:
+            assert time.monotonic() < deadline and parent.poll() is None, "the workers never started"
+            time.sleep(0.1)
+        time.sleep(2)  # the workers run their initializer, then a job
+        pids = workers()
+        os.kill(parent.pid, signal.SIGKILL)
+    finally:
+        parent.wait(timeout=30)
+    deadline = time.monotonic() + 10
+    while any(Path(f"/proc/{p}").exists() and "Z" not in Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1][:3]
+              for p in pids):
+        assert time.monotonic() < deadline, f"workers {pids} outlived their killed parent"
+        time.sleep(0.1)
