@@ -63,12 +63,16 @@ def _natural_key(name: str) -> list:
     return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]
 
 
+#: Frames are at least this many pixels on each side (SIFT and the perception need some).
+MIN_SIDE_PX = 32
+
+
 def decode_image(path: Path) -> np.ndarray:
     """Read an image file as BGR uint8 (H, W, 3).
 
     Raises:
-        FrameSourceError: unreadable, not an image, or a truncated JPEG (OpenCV would silently
-            fill the missing part with grey).
+        FrameSourceError: unreadable, not an image, a truncated JPEG (OpenCV would silently
+            fill the missing part with grey), or smaller than ``MIN_SIDE_PX`` on a side.
     """
     try:
         data = path.read_bytes()
@@ -81,6 +85,9 @@ def decode_image(path: Path) -> np.ndarray:
         raise FrameSourceError(f"{path}: cannot decode image (corrupt, or not an image despite its name)")
     if data[:2] == b"\xff\xd8" and b"\xff\xd9" not in data[-64:]:
         raise FrameSourceError(f"{path}: truncated JPEG (no end-of-image marker)")
+    if min(image.shape[:2]) < MIN_SIDE_PX:
+        raise FrameSourceError(f"{path}: too small to map: {image.shape[1]}x{image.shape[0]} pixels "
+                               f"(at least {MIN_SIDE_PX} on each side)")
     return image
 
 

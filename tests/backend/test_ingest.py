@@ -111,7 +111,8 @@ def test_corrupt_and_non_image_files_are_skipped_by_name(tmp_path, capsys):
     assert [f[2] for f in _frames(ws)] == ["img_0.jpg", "img_1.jpg", "img_2.jpg", "img_5.jpg"]
 
 
-@pytest.mark.parametrize("case", ["missing", "empty", "only_text", "mixed_sizes", "bad_video", "single_image"])
+@pytest.mark.parametrize("case", ["missing", "empty", "only_text", "mixed_sizes", "bad_video", "single_image",
+                                  "tiny_images"])
 def test_bad_input_gives_one_clear_error_and_stores_nothing(tmp_path, capsys, case):
     src = tmp_path / "src"
     expected = {
@@ -121,6 +122,7 @@ def test_bad_input_gives_one_clear_error_and_stores_nothing(tmp_path, capsys, ca
         "mixed_sizes": "images of different sizes: 3 are 320x240 (e.g. img_0.jpg); 1 are 160x120 (e.g. small.jpg)",
         "bad_video": "cannot open video",
         "single_image": "a single image is not a drive",
+        "tiny_images": "no readable images (3 files skipped: 0.png: too small to map: 1x1 pixels (at least 32",
     }[case]
     if case == "empty":
         src.mkdir()
@@ -136,6 +138,10 @@ def test_bad_input_gives_one_clear_error_and_stores_nothing(tmp_path, capsys, ca
     elif case == "single_image":
         src = tmp_path / "one.png"
         cv2.imwrite(str(src), _image(0))
+    elif case == "tiny_images":
+        src.mkdir()
+        for i in range(3):
+            cv2.imwrite(str(src / f"{i}.png"), np.full((1, 1, 3), 40 * i, np.uint8))
     ws = tmp_path / "ws"
     assert _ingest(ws, "s", "v1", str(src)) == 2
     err = capsys.readouterr().err
