@@ -259,10 +259,11 @@ def cmd_eval(args: argparse.Namespace) -> int:
         from backend.evaluate_perception import reviewed_images
 
         site, version = args.from_reviews
-        args.dataset = reviewed_images(Workspace.resolve(args.workspace), site, version)
+        dataset = reviewed_images(Workspace.resolve(args.workspace), site, version)
     elif args.dataset is None:
         raise MapreviewError(f"eval {args.kind} needs a DATASET folder")
-    dataset = args.dataset if args.from_reviews else Path(args.dataset).expanduser().resolve()
+    else:
+        dataset = Path(args.dataset).expanduser().resolve()
     if args.kind == "fusion":
         from backend.evaluate_fusion import eval_fusion, format_fusion
         from backend.perceive import PerceiveConfig

@@ -310,10 +310,9 @@ def _pair_moves(removed: list[ChangeObject], added: list[ChangeObject], cfg: Cha
                 continue
             # Their images' word first (features that move together), then shape and look.
             matched = same(r, a) if same is not None else 0
-            alike = similarity(r, a)
             if matched > 0:
                 pairs.append((0, -matched, i, j))
-            elif alike >= cfg.min_similarity:
+            elif (alike := similarity(r, a)) >= cfg.min_similarity:
                 pairs.append((1, -alike, i, j))
     used_r, used_a, moved = set(), set(), []
     for *_, i, j in sorted(pairs):
