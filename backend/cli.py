@@ -115,7 +115,8 @@ def _pose_config(args: argparse.Namespace, camera_height_default: float | None):
     cfg = PoseConfig()
     height = camera_height_default if args.camera_height is None else args.camera_height
     sfm = replace(cfg.sfm, mapper=args.mapper, matcher=args.matcher,
-                  refine_intrinsics=True if args.refine_intrinsics else None)
+                  refine_intrinsics=True if args.refine_intrinsics else None,
+                  deterministic=args.deterministic or cfg.sfm.deterministic)
     if args.intrinsics is not None:
         sfm = with_intrinsics(sfm, args.intrinsics)
     return replace(cfg, sfm=sfm,
@@ -424,6 +425,9 @@ def build_parser() -> argparse.ArgumentParser:
                             "whose SfM refines it to ~545 px)")
         p.add_argument("--mapper", choices=("incremental", "global"), default="incremental")
         p.add_argument("--matcher", choices=("auto", "sequential", "exhaustive"), default="auto")
+        p.add_argument("--deterministic", action="store_true",
+                       help="the same poses from the same frames on every run: SfM on one thread with a fixed seed "
+                            "(slower; also MAPREVIEW_DETERMINISTIC=1)")
 
     def perception_options(p: argparse.ArgumentParser) -> None:
         p.add_argument("--preset", choices=("classical", "paper", "learned"), default="classical",

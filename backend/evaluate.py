@@ -80,7 +80,7 @@ def read_sequence(folder: Path, stride: int = 1, limit: int | None = None) -> Se
                     gravity / np.linalg.norm(gravity) if gravity is not None else None, drive)
 
 
-def eval_poses(folder: Path, cfg: PoseConfig = PoseConfig(), *, stride: int = 1, limit: int | None = None,
+def eval_poses(folder: Path, cfg: PoseConfig | None = None, *, stride: int = 1, limit: int | None = None,
                work_dir: Path | None = None, self_calibrate: bool = False) -> dict:
     """Pose a sequence with the pose stage's SfM and alignment and compare with its ground truth.
 
@@ -94,6 +94,7 @@ def eval_poses(folder: Path, cfg: PoseConfig = PoseConfig(), *, stride: int = 1,
         and the true up direction in the camera's axes), ``scale_error``, ``seconds_per_frame``,
         and details.
     """
+    cfg = cfg or PoseConfig()
     seq = read_sequence(folder, stride, limit)
     if cfg.sfm.intrinsics is None and not self_calibrate:
         cfg = replace(cfg, sfm=with_intrinsics(cfg.sfm, seq.intrinsics))

@@ -157,7 +157,7 @@ def _icp_sim3(source: np.ndarray, target: np.ndarray) -> np.ndarray:
 
 
 def eval_fusion(folder: Path, *, stride: int = 1, limit: int | None = None, depth: DepthConfig = DepthConfig(),
-                pose: PoseConfig = PoseConfig(), perceive: PerceiveConfig = PerceiveConfig(),
+                pose: PoseConfig | None = None, perceive: PerceiveConfig = PerceiveConfig(),
                 fuse: FuseConfig = FuseConfig(), work_dir: Path | None = None, self_calibrate: bool = False) -> dict:
     """Run the pipeline on the sequence and measure its map (module docstring). Returns the
     DESIGN.md keys ``frames``, ``accuracy_median_m``, ``completeness_5cm``, ``label_accuracy``
@@ -166,6 +166,7 @@ def eval_fusion(folder: Path, *, stride: int = 1, limit: int | None = None, dept
     SfM is given the sequence's intrinsics unless ``self_calibrate`` (it estimates them, as for
     a camera of unknown intrinsics; the reference is back-projected with them either way)."""
     fusion = fuse.fusion
+    pose = pose or PoseConfig()
     import open3d as o3d
     from scipy.spatial import cKDTree
 

@@ -25,6 +25,7 @@ and Z up.
 
 from __future__ import annotations
 
+import os
 import shutil
 import time
 from collections.abc import Callable
@@ -35,6 +36,10 @@ from typing import Literal
 import cv2
 import numpy as np
 import pycolmap
+
+
+#: The environment variable that makes :attr:`SfmConfig.deterministic` the default.
+DETERMINISTIC_ENV = "MAPREVIEW_DETERMINISTIC"
 
 
 class SfmError(RuntimeError):
@@ -71,9 +76,14 @@ class SfmConfig:
     #: Images are downscaled for SIFT so that their longer side is at most this (pixels).
     max_image_size: int = 1600
     max_num_features: int = 8192
-    #: Seed of the loop-closure vocabulary. (The mapper is not seeded: a seed makes pycolmap
-    #: single-threaded, 2.8x slower on 7-Scenes.)
+    #: Seed of the loop-closure vocabulary, and of pycolmap's RANSAC and mapper when ``deterministic``.
     seed: int = 0
+    #: The same poses from the same frames on every run: pycolmap single-threaded and seeded with
+    #: ``seed`` (extraction, matching, verification, mapping). Multi-threaded, its RANSAC and the
+    #: order in which threads finish vary, and a frame at a turn may register on one run and not
+    #: the next. Off by default: mapping is 2.8x slower on 7-Scenes. The default comes from the
+    #: environment variable ``MAPREVIEW_DETERMINISTIC=1`` (the test suite sets it).
+    deterministic: bool = field(default_factory=lambda: os.environ.get(DETERMINISTIC_ENV) == "1")
 
 
 def with_intrinsics(cfg: SfmConfig, intrinsics: tuple[float, float, float, float]) -> SfmConfig:
@@ -189,7 +199,7 @@ def _loop_pairs(db_path: Path, names: list[str], cfg: SfmConfig) -> list[tuple[s
     return [(names[i], names[j]) for i, j in sorted(pairs)]
 
 
-def run_sfm(image_dir: Path, names: list[str], work_dir: Path, cfg: SfmConfig = SfmConfig(),
+def run_sfm(image_dir: Path, names: list[str], work_dir: Path, cfg: SfmConfig | None = None,
             progress: Callable[[str, int, int], None] | None = None) -> SparseModel:
     """Pose the frames ``names`` (files in ``image_dir``, in drive order).
 
@@ -201,6 +211,7 @@ def run_sfm(image_dir: Path, names: list[str], work_dir: Path, cfg: SfmConfig = 
     Raises:
         SfmError: when almost nothing registers, with the reason and what to try.
     """
+    cfg = cfg or SfmConfig()
     work_dir.mkdir(parents=True, exist_ok=True)
     stamp = work_dir / "config.txt"
     key = f"{cfg!r}\n{names!r}"
@@ -215,6 +226,7 @@ def run_sfm(image_dir: Path, names: list[str], work_dir: Path, cfg: SfmConfig = 
         extraction = pycolmap.FeatureExtractionOptions()
         extraction.max_image_size = cfg.max_image_size
         extraction.sift.max_num_features = cfg.max_num_features
+        extraction.num_threads = _threads(cfg)
         if progress:
             progress("features", 0, len(names))
         pycolmap.extract_features(db_path, image_dir, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
@@ -226,20 +238,24 @@ def run_sfm(image_dir: Path, names: list[str], work_dir: Path, cfg: SfmConfig = 
         if progress:
             progress("matching", 0, len(names))
         if exhaustive:
-            pycolmap.match_exhaustive(db_path, device=pycolmap.Device.cpu)
+            pycolmap.match_exhaustive(db_path, matching_options=_matching_options(cfg),
+                                      verification_options=_verification_options(cfg), device=pycolmap.Device.cpu)
             pairs["exhaustive"] = len(names) * (len(names) - 1) // 2
         else:
             seq = pycolmap.SequentialPairingOptions()
             seq.overlap = cfg.overlap
             seq.quadratic_overlap = True
-            pycolmap.match_sequential(db_path, pairing_options=seq, device=pycolmap.Device.cpu)
+            pycolmap.match_sequential(db_path, matching_options=_matching_options(cfg), pairing_options=seq,
+                                      verification_options=_verification_options(cfg), device=pycolmap.Device.cpu)
             loops = _loop_pairs(db_path, names, cfg)
             if loops:
                 pair_file = work_dir / "loop_pairs.txt"
                 pair_file.write_text("".join(f"{a} {b}\n" for a, b in loops))
                 imported = pycolmap.ImportedPairingOptions()
                 imported.match_list_path = str(pair_file)
-                pycolmap.match_image_pairs(db_path, pairing_options=imported, device=pycolmap.Device.cpu)
+                pycolmap.match_image_pairs(db_path, matching_options=_matching_options(cfg), pairing_options=imported,
+                                           verification_options=_verification_options(cfg),
+                                           device=pycolmap.Device.cpu)
             pairs["loop_candidates"] = len(loops)
         timings["match_s"] = time.perf_counter() - t1
         stamp.write_text(key)
@@ -252,7 +268,7 @@ def run_sfm(image_dir: Path, names: list[str], work_dir: Path, cfg: SfmConfig = 
         t3 = time.perf_counter()
         if progress:
             progress("verifying the matches with that calibration", 0, len(names))
-        calibrated = _with_prior_camera(db_path, work_dir / CALIBRATED_DATABASE, _largest(models))
+        calibrated = _with_prior_camera(db_path, work_dir / CALIBRATED_DATABASE, _largest(models), cfg)
         progress_again = (lambda step, done, total: progress(f"{step} again", done, total)) if progress else None
         again = _map(calibrated, image_dir, work_dir / "sparse-again", cfg, names, progress_again)
         again = _complete(calibrated, image_dir, work_dir / "sparse-again", again, len(names), cfg)
@@ -321,6 +337,7 @@ def _map(db_path: Path, image_dir: Path, out: Path, cfg: SfmConfig, names: list[
     out.mkdir(parents=True)
     if cfg.mapper == "global":
         opts = pycolmap.GlobalPipelineOptions()
+        opts.num_threads, opts.random_seed = _threads(cfg), _seed(cfg)
         if progress:
             progress("mapping (global)", 0, len(names))
         return pycolmap.global_mapping(db_path, image_dir, out, opts)
@@ -343,6 +360,29 @@ def _incremental_options(cfg: SfmConfig) -> pycolmap.IncrementalPipelineOptions:
     opts.mapper.init_min_tri_angle = cfg.init_min_tri_angle_deg
     opts.ba_refine_focal_length = refine
     opts.ba_refine_extra_params = refine
+    opts.num_threads, opts.random_seed = _threads(cfg), _seed(cfg)
+    return opts
+
+
+def _threads(cfg: SfmConfig) -> int:
+    """pycolmap's thread count: 1 when deterministic, else all cores (-1)."""
+    return 1 if cfg.deterministic else -1
+
+
+def _seed(cfg: SfmConfig) -> int:
+    """pycolmap's random seed: ``cfg.seed`` when deterministic, else -1 (a seed from the clock)."""
+    return cfg.seed if cfg.deterministic else -1
+
+
+def _matching_options(cfg: SfmConfig) -> pycolmap.FeatureMatchingOptions:
+    opts = pycolmap.FeatureMatchingOptions()
+    opts.num_threads = _threads(cfg)
+    return opts
+
+
+def _verification_options(cfg: SfmConfig) -> pycolmap.TwoViewGeometryOptions:
+    opts = pycolmap.TwoViewGeometryOptions()
+    opts.ransac.random_seed = _seed(cfg)
     return opts
 
 
@@ -393,7 +433,7 @@ def _largest(models: dict[int, pycolmap.Reconstruction]) -> pycolmap.Reconstruct
     return max(models.values(), key=lambda m: m.num_reg_images())
 
 
-def _with_prior_camera(db_path: Path, out: Path, model: pycolmap.Reconstruction) -> Path:
+def _with_prior_camera(db_path: Path, out: Path, model: pycolmap.Reconstruction, cfg: SfmConfig) -> Path:
     """A copy of the database at ``out`` whose camera starts from ``model``'s (refined) one:
     its parameters become the prior the mapper initialises and refines from, and the matches
     are verified again with it (as calibrated pairs: essential rather than fundamental matrices)."""
@@ -405,7 +445,9 @@ def _with_prior_camera(db_path: Path, out: Path, model: pycolmap.Reconstruction)
         prior.has_prior_focal_length = True
         db.update_camera(prior)
         db.clear_two_view_geometries()
-    pycolmap.geometric_verification(out)
+    verifier = pycolmap.GeometricVerifierOptions()
+    verifier.num_threads = _threads(cfg)
+    pycolmap.geometric_verification(out, verifier_options=verifier, two_view_geometry_options=_verification_options(cfg))
     return out
 
 

@@ -11,8 +11,13 @@ from pathlib import Path
 import pytest
 
 from data.demo_drive import DriveConfig, generate_site
+from reconstruction.sfm import DETERMINISTIC_ENV
 
 REPO = Path(__file__).resolve().parents[1]
+
+# SfM in tests gives the same answer on every run (issue 25 item 7): pycolmap single-threaded and
+# seeded, here and in the `mapreview` processes the tests start (they inherit the environment).
+os.environ[DETERMINISTIC_ENV] = "1"
 
 
 def shared_data_dir() -> Path:

@@ -251,9 +251,9 @@ def test_export_simplified_to_a_face_budget(fused_ws, tmp_path):
     gap, _ = cKDTree(vertices(full)).query(vertices(small))
     assert gap.max() < 1e-5  # each kept vertex is one of the map's own (its label and colour with it)
     area = sum(g.area for g in small.geometry.values()) / sum(g.area for g in full.geometry.values())
-    # The surface stays (coarser). The 14-frame map differs with each SfM run, and so does what
-    # the decimation bridges: 0.83, 0.88, 1.05 and 1.38 in four runs (1.38 failed the old 1.3).
-    assert 0.6 < area < 1.6
+    # The surface stays (coarser). Unseeded, the 14-frame map differed with each SfM run, and so
+    # did what the decimation bridges: 0.83, 0.88, 1.05 and 1.38 in four runs; seeded, 1.04.
+    assert 0.9 < area < 1.2
     sidecar = json.loads(out[-1].read_text())
     assert sidecar["faces"] == faces and sidecar["faces_fused"] > 2000
     with pytest.raises(MapreviewError, match="at least 100 faces"):
@@ -285,11 +285,11 @@ def test_eval_fusion_measures_a_short_drive(small_drive, tmp_path, capsys):
     assert main(["eval", "fusion", str(small_drive / "v1"), "--limit", "10", "--json", str(out)]) == 0
     r = json.loads(out.read_text())
     assert {"frames", "accuracy_median_m", "completeness_5cm", "label_accuracy"} <= set(r)
-    assert r["frames"] == 10 and r["registered"] >= 9
+    assert r["frames"] == 10 and r["registered"] == 10
     assert r["accuracy_median_m"] < 0.03 and r["completeness_5cm"] > 0.75
     assert r["fusion_check_median_m"] < 0.005  # the ground truth through our TSDF reproduces the meshes
     assert 0.005 < r["voxel_gt_m"] < 0.02  # the voxel in the ground truth's metres (the median depth / 150)
-    assert r["label_accuracy"]["floor"] > 0.9  # 97.0-98.8 % in three runs
+    assert r["label_accuracy"]["floor"] > 0.99  # 97.0-98.8 % in three unseeded runs; seeded 99.9 %
     # The depth maps themselves, stereo's pixels and the filled ones apart (one run: 43 % of the
     # true pixels kept at a 1.1 % median AbsRel, 37 % filled at 1.6 %).
     kept, filled = r["depth_maps"]["kept"], r["depth_maps"]["filled"]

@@ -82,13 +82,10 @@ def test_low_resolution_drive_registers_every_frame(tmp_path, small_drive):
     assert main(["--workspace", str(ws), "ingest", "d", "v2", str(small_drive / "v2"), "--fps", "0"]) == 0
     assert main(["--workspace", str(ws), "process", "d", "v2", "--until", "pose"]) == 0
     frames, rec = _posed(ws, "d", "v2")
-    # Mapping is multi-threaded and not bit-repeatable. A few frames at the turn may still pose off
-    # the path after re-registration (a CI run: frames 23-26, 0.74 m up) and are dropped with a
-    # note; what must not happen is a split: one model from the first frames to the last.
-    posed = [f[0] for f in frames if f[2]]
-    assert rec["registered"] >= 42 and min(posed) <= 2 and max(posed) >= 45
-    assert all(m["frames"] < 3 for m in rec["other_models"])
-    assert all(f[4] for f in frames if not f[2])  # every frame left out says why
+    # Multi-threaded, a few frames at the turn sometimes still posed off the path after
+    # re-registration (a CI run: frames 23-26, 0.74 m up) and were dropped with a note. Seeded (as
+    # SfM is in tests), one model holds every frame.
+    assert rec["registered"] == 48 and all(f[2] for f in frames) and rec["other_models"] == []
 
 
 def test_eval_poses_with_the_sequences_intrinsics_or_self_calibrated(tmp_path, small_drive, capsys):

@@ -79,18 +79,20 @@ def test_a_drive_of_unknown_intrinsics_is_mapped_again_from_its_calibration(smal
     # COLMAP's guess (f = 384 px) with uncalibrated two-view geometries, three runs gave f
     # 246.8-247.3, ATE 1.41 cm and camera heights 0.270-0.342 m; mapped again from that calibration,
     # five runs gave f 248.6-250.0, ATE 0.74-0.87 cm and heights within 0.024-0.032 m of each other.
+    # SfM is seeded in tests (conftest): the seeded run poses all 24, f 250.4, ATE 0.89 cm, heights
+    # within 0.021 m.
     names = [f"frame-{i:06d}.color.png" for i in range(24)]
     steps: list[str] = []
     posed = posing.pose_drive(small_drive / "v1", names, tmp_path / "sfm", SfmConfig(),
                               AlignConfig(camera_height_m=0.3), progress=lambda step, done, total: steps.append(step))
-    assert len(posed.registered) >= 23 and "map_again_s" in posed.model.timings
+    assert len(posed.registered) == 24 and "map_again_s" in posed.model.timings
     assert steps.index("mapping") < steps.index("mapping again")  # the user sees the second pass
-    assert posed.model.camera_model == "SIMPLE_RADIAL" and abs(posed.model.camera_params[0] - 250.0) < 2.5
+    assert posed.model.camera_model == "SIMPLE_RADIAL" and abs(posed.model.camera_params[0] - 250.0) < 1.0
     centres = camera_centers(posed.cam_from_world)
-    assert np.ptp(centres[:, 2]) < 0.05  # the drive's floor stays level under the camera
+    assert np.ptp(centres[:, 2]) < 0.025  # the drive's floor stays level under the camera
     truth = np.array([np.loadtxt(small_drive / "v1" / f"frame-{i:06d}.pose.txt")[:3, 3] for i in posed.registered])
     ate, _ = ate_rmse(centres, truth)
-    assert ate < 0.0115
+    assert ate < 0.0095
 
 
 def test_a_second_mapping_that_poses_fewer_frames_is_not_kept(small_drive, tmp_path, monkeypatch):
@@ -105,6 +107,18 @@ def test_a_second_mapping_that_poses_fewer_frames_is_not_kept(small_drive, tmp_p
     names = [f"frame-{i:06d}.color.png" for i in range(24)]
     posed = posing.pose_drive(small_drive / "v1", names, tmp_path / "sfm", SfmConfig(),
                               AlignConfig(camera_height_m=0.3))
-    # The first mapping is kept (it posed 23 or 24 of the 24 frames in the runs seen).
-    assert posed.model.mapped_again is False and len(posed.registered) >= 20
+    # The first mapping is kept (it posed 23 or 24 of the 24 frames in the runs seen; seeded, 23).
+    assert posed.model.mapped_again is False and len(posed.registered) >= 23
     assert posed.model.database == tmp_path / "sfm" / "database.db"  # the first mapping's, for reregister too
+
+
+def test_deterministic_sfm_gives_the_same_poses_on_every_run(small_drive, tmp_path):
+    # Seeded and single-threaded, two runs from scratch (features, matches, mapping) agree to the
+    # last bit; the seed is part of the settings (another seed: another, equally good, model).
+    names = [f"frame-{i:06d}.color.png" for i in range(14)]
+    runs = [run_sfm(small_drive / "v1", names, tmp_path / f"sfm{k}", SfmConfig(deterministic=True, seed=seed))
+            for k, seed in enumerate((0, 0, 1))]
+    assert runs[0].cam_from_world.keys() == runs[1].cam_from_world.keys() == set(range(14))
+    assert all(np.array_equal(runs[0].cam_from_world[i], runs[1].cam_from_world[i]) for i in range(14))
+    assert np.array_equal(runs[0].points, runs[1].points)
+    assert not np.array_equal(runs[0].points, runs[2].points)
