@@ -4,13 +4,16 @@ VENV ?= .venv
 WORKSPACE ?= mapreview-workspace
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test setup system-deps bench
+.PHONY: demo test lint setup system-deps bench
 
 demo: setup
 	$(VENV)/bin/mapreview --workspace $(WORKSPACE) demo $(DEMO_ARGS)
 
-test: setup
+test: setup lint
 	$(VENV)/bin/python -m pytest $(PYTEST_ARGS)
+
+lint: setup
+	$(VENV)/bin/ruff check .
 
 setup: system-deps $(STAMP)
 

@@ -33,6 +33,7 @@ from backend.plyio import PlyMap, read_ply
 from backend.stage import Stage, StageContext, config_dict, run_folder
 from backend.workspace import Workspace
 from perception.labels import Label
+from reconstruction.appearance import AppearanceConfig, SameObject
 from reconstruction.changes import (
     Analysis,
     ChangeConfig,
@@ -42,7 +43,6 @@ from reconstruction.changes import (
     change_objects,
     downsample,
 )
-from reconstruction.appearance import AppearanceConfig, SameObject
 from reconstruction.localise import Drive, FrameFeatures, LocaliseConfig, localise
 from reconstruction.register import RegisterConfig, Registration, assess, register
 from reconstruction.sfm import camera_matrix
@@ -130,7 +130,7 @@ def open_drive(workspace: Workspace, site: str, version: str, vid: int | None = 
         yield None
         return
     poses, names = {}, {}
-    for idx, image, pose, model, params in rows:
+    for idx, image, pose, _model, _params in rows:
         T = np.eye(4)
         T[:3] = np.asarray(pose, float).reshape(3, 4)
         poses[int(idx)], names[int(idx)] = np.linalg.inv(T), Path(image).name

@@ -92,7 +92,7 @@ def write_e57(out: Path, cloud: PlyMap, images: list[PinholeImage]) -> dict[str,
         for im in images:
             jpeg, w, h = _jpeg(im.image)
             node = libe57.StructureNode(imf)
-            node.set("guid", libe57.StringNode(imf, "{%s}" % uuid.uuid4()))
+            node.set("guid", libe57.StringNode(imf, f"{{{uuid.uuid4()}}}"))
             node.set("name", libe57.StringNode(imf, im.name))
             node.set("description", libe57.StringNode(imf, CAMERA_AXES))
             node.set("pose", _pose(imf, libe57, im.world_from_cam))

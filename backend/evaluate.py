@@ -55,7 +55,7 @@ def read_sequence(folder: Path, stride: int = 1, limit: int | None = None) -> Se
     """Read a sequence folder; clear errors for missing files or malformed poses."""
     if not folder.is_dir():
         raise MapreviewError(f"{folder}: not a folder")
-    names = sorted((p.name for p in folder.iterdir() if _COLOR.match(p.name)))
+    names = sorted(p.name for p in folder.iterdir() if _COLOR.match(p.name))
     if not names:
         raise MapreviewError(f"{folder}: no frame-N.color.jpg/png files (not a sequence folder)")
     names = names[::stride][:limit]

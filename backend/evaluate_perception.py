@@ -213,7 +213,7 @@ def eval_vp(folder: Path, cfg: PerceptionConfig = PerceptionConfig(), *, stride:
         paths.append(found[0])
     errors: dict[str, list[float]] = {"fused": [], "edge": [], "depth": []}
     per_image, secs = [], []
-    for (path, (h0, w0), r), n in zip(perceive_all([(p, K[0, 0]) for p in paths], cfg, progress=progress), names):
+    for (path, _shape, r), n in zip(perceive_all([(p, K[0, 0]) for p in paths], cfg, progress=progress), names):
         dirs = truth[n]
         row = {"image": path.name}
         for kind, pt in (("fused", r.fused_vp), ("edge", r.edge_vp), ("depth", r.depth_vp)):

@@ -27,14 +27,14 @@ from __future__ import annotations
 import json
 from collections.abc import Callable
 from dataclasses import replace
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from importlib import metadata
 from pathlib import Path
 
 import numpy as np
 
-from backend.errors import MapreviewError
 from backend.e57_export import CAMERA_AXES, PinholeImage, write_e57
+from backend.errors import MapreviewError
 from backend.ifc_export import DEFAULT_IFC_FACES, IfcIds, element_guid, write_ifc
 from backend.las_export import CLASS_NAMES, write_las
 from backend.lod import decimate, simplify_mesh
@@ -133,7 +133,7 @@ def export_map(workspace: Workspace, site: str, version: str, fmt: str, out: Pat
             mesh = simplified(mesh, max_faces)
     units = "metres" if metric else "SfM units (unscaled)"
     keep = labels or set(MAP_LABELS)
-    info = {"site": site, "version": version, "exported_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+    info = {"site": site, "version": version, "exported_at": datetime.now(UTC).isoformat(timespec="seconds"),
             "generator": f"mapreview {_version()}",
             "units": units,
             "scale_source": alignment.scale_source if alignment else None,

@@ -25,6 +25,7 @@ from backend.errors import MapreviewError
 from backend.plyio import write_ply
 from backend.stage import Stage, StageContext, is_current, run_folder
 from perception.labels import Label
+from reconstruction.align import Alignment
 from reconstruction.frames import FrameSourceError, decode_image
 from reconstruction.fusion import (
     FusionConfig,
@@ -36,7 +37,6 @@ from reconstruction.fusion import (
     refine_labels,
     voxel_size,
 )
-from reconstruction.align import Alignment
 from reconstruction.lens import Lens, to_pinhole
 
 MAP_PREFIX = "map-"

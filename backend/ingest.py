@@ -26,8 +26,15 @@ from backend.perceive import PERCEPTION_DIR
 from backend.pose import POSE_TABLES
 from backend.stage import Stage, StageContext, config_dict
 from reconstruction.frames import (
-    IMAGE_SUFFIXES, Candidate, FrameSourceError, Skipped, reject_blurred, scan_image_folder,
-    scan_video, subsample_by_time, video_frame_count,
+    IMAGE_SUFFIXES,
+    Candidate,
+    FrameSourceError,
+    Skipped,
+    reject_blurred,
+    scan_image_folder,
+    scan_video,
+    subsample_by_time,
+    video_frame_count,
 )
 
 _FRAMES_PREFIX = "frames-"

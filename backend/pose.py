@@ -22,7 +22,6 @@ from reconstruction.align import AlignConfig
 from reconstruction.posing import pose_drive
 from reconstruction.sfm import SfmConfig, SfmError, configure_logging, with_intrinsics
 
-
 #: The tables this stage fills for a version (besides the pose columns of ``frames``).
 POSE_TABLES = ("reconstructions", "sparse_points", "point_tracks")
 
@@ -142,13 +141,13 @@ def run(ctx: StageContext) -> dict:
                         "camera_model = ?, camera_params = ?, reproj_error_px = ?, num_points = ? "
                         "WHERE version_id = ? AND idx = ?", updates)
         # duckdb scans these dicts of numpy columns by their variable names.
-        pts = {
+        pts = {  # noqa: F841 (read by duckdb)
             "version_id": np.full(len(points), vid, np.int32), "point_id": np.arange(len(points), dtype=np.int32),
             "x": points[:, 0], "y": points[:, 1], "z": points[:, 2],
             "r": model.colors[:, 0], "g": model.colors[:, 1], "b": model.colors[:, 2],
             "error_px": model.point_error, "track_length": track_length.astype(np.int32)}
         con.execute("INSERT INTO sparse_points SELECT * FROM pts")
-        tracks = {
+        tracks = {  # noqa: F841 (read by duckdb)
             "version_id": np.full(len(model.track_point), vid, np.int32),
             "point_id": model.track_point.astype(np.int32), "frame_idx": model.track_frame.astype(np.int32),
             "u": model.track_uv[:, 0], "v": model.track_uv[:, 1]}

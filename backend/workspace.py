@@ -39,7 +39,7 @@ class Workspace:
     root: Path
 
     @classmethod
-    def resolve(cls, path: str | os.PathLike | None = None) -> "Workspace":
+    def resolve(cls, path: str | os.PathLike | None = None) -> Workspace:
         """The workspace given on the command line, in the environment, or the default."""
         chosen = path or os.environ.get(ENV_WORKSPACE) or DEFAULT_WORKSPACE
         root = Path(chosen).expanduser().resolve()

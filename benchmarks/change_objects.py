@@ -15,17 +15,15 @@ from __future__ import annotations
 import argparse
 import pickle
 import time
+from contextlib import ExitStack
 from dataclasses import fields, replace
 from pathlib import Path
-
-from contextlib import ExitStack
 
 from backend.compare import load_analysis, load_comparison, load_views, open_drive
 from backend.evaluate_changes import change_truth
 from backend.workspace import Workspace
 from reconstruction.appearance import AppearanceConfig, SameObject
 from reconstruction.changes import ChangeConfig, change_objects
-
 
 #: The settings the per-point analysis depends on (the cache is kept per their values).
 ANALYSIS_FIELDS = ("voxel_m", "depth_tol_m", "depth_tol_rel", "depth_max_m", "min_free_votes", "free_ratio",

@@ -93,7 +93,8 @@ def main() -> None:
         s, R, t = _gt_from_map(ws, args.site, version, source)
         mesh = load_map_view(ws, args.site, version).mesh
         found = map_elements(mesh)
-        to_gt = lambda xy: ((s * R @ np.r_[xy, 0.0]) + t)[:2]  # noqa: E731
+        def to_gt(xy, s=s, R=R, t=t):
+            return ((s * R @ np.r_[xy, 0.0]) + t)[:2]
         gt = mesh.xyz[::4] @ (s * R).T + t
         standing = gt[(gt[:, 2] > 0.3) & (gt[:, 2] < 2.0), :2]
         rows, cover, seen_cover = _score_walls([(to_gt(w.start), to_gt(w.end)) for w in found.walls], true, standing)

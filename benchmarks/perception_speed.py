@@ -14,12 +14,11 @@ import argparse
 import json
 import os
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
 import numpy as np
-
-from dataclasses import replace
 
 from perception.pipeline import Perceiver
 from perception.presets import PRESETS, preset

@@ -43,9 +43,9 @@ import cv2
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from data.render import SiteRenderer
 from data.layout import SyntheticSite, make_site, observe_changes, seen_grid
 from data.paths import RoundedPath
+from data.render import SiteRenderer
 from data.scene import DEMO_LAYOUT, VERSIONS, SceneObject, build_site, site_changes
 from perception.labels import Label
 

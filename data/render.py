@@ -122,11 +122,11 @@ class SiteRenderer:
         for light in self.lights:
             to_light = light[None, :] - p
             dist2 = _dot(to_light, to_light)
-            l = to_light / np.sqrt(dist2)[:, None]
+            towards = to_light / np.sqrt(dist2)[:, None]
             falloff = 4.0 / (4.0 + dist2)
-            diffuse += 0.45 * np.maximum(0, _dot(n, l)) * falloff
+            diffuse += 0.45 * np.maximum(0, _dot(n, towards)) * falloff
             if strength > 0:
-                half = l - view
+                half = towards - view
                 half /= np.sqrt(_dot(half, half))[:, None]
                 # Highlights are not dimmed with distance as much as diffuse light: a polished
                 # floor mirrors lights far down the corridor.

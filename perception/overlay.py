@@ -8,7 +8,6 @@ import numpy as np
 from perception.labels import LABEL_COLORS, Label
 from perception.pipeline import Perception
 
-
 #: VP marker colours (RGB) on the overlay.
 VP_COLORS = {"edge": (60, 120, 255), "depth": (255, 220, 0), "fused": (255, 40, 40)}
 #: What the overlay's marks mean, (RGB, words), for a legend beside it (the image carries no text:

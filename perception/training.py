@@ -4,7 +4,7 @@ soft-margin ``LinearSVC``), and reading / writing the boundaries with their prov
 from __future__ import annotations
 
 import json
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
@@ -38,7 +38,7 @@ def fit_boundary(x: np.ndarray, y: np.ndarray, c: float = 1.0, source: str = "")
 def save_boundaries(path: Path, gap: LinearBoundary, dispersion: LinearBoundary, provenance: dict) -> None:
     """Write both boundaries and where they come from (datasets, frames, date, scores) as JSON."""
     doc = {"gap": gap.__dict__, "dispersion": dispersion.__dict__,
-           "provenance": {"fitted_at": datetime.now(timezone.utc).isoformat(timespec="seconds"), **provenance}}
+           "provenance": {"fitted_at": datetime.now(UTC).isoformat(timespec="seconds"), **provenance}}
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(doc, indent=1))
 

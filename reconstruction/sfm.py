@@ -37,7 +37,6 @@ import cv2
 import numpy as np
 import pycolmap
 
-
 #: The environment variable that makes :attr:`SfmConfig.deterministic` the default.
 DETERMINISTIC_ENV = "MAPREVIEW_DETERMINISTIC"
 
@@ -517,7 +516,7 @@ def _to_sparse_model(db_path: Path, image_dir: Path, names: list[str], models: d
     frame_err: dict[int, list[float]] = {}
     name_of_image = {im.image_id: im.name for im in best.images.values()}
     keypoints = {im.image_id: np.array([p.xy for p in im.points2D]) for im in best.images.values()}
-    for row, (pid, p) in enumerate(best.points3D.items()):
+    for row, p in enumerate(best.points3D.values()):
         pts.append(p.xyz)
         cols.append(p.color)
         errs.append(p.error)

@@ -419,7 +419,7 @@ class ComparePanel:
     def before_after(self, o: ChangeObject) -> np.ndarray:
         """The best frame of A and of B for change ``o``, side by side, its box on both (a moved
         object's old place on A, its new place on B)."""
-        s, c = self.session, self.current.comparison
+        c = self.current.comparison
         frame_a = self.current.best_frame(c.version_a, o.frames_a)
         frame_b = self.current.best_frame(c.version_b, o.frames_b)
         was = box_corners(o.from_min, o.from_max) if o.from_min is not None else box_corners(o.box_min, o.box_max)

@@ -50,7 +50,7 @@ def test_image_folder_in_natural_order_copied_and_idempotent(tmp_path, capsys):
     frames = _frames(ws)
     assert [f[2] for f in frames] == [f"img_{i}.jpg" for i in range(12)]  # img_10 after img_9
     vdir = Workspace(ws).version_dir("s", "v1")
-    for idx, rel, name, w, h in frames:
+    for _idx, rel, name, w, h in frames:
         assert (vdir / rel).read_bytes() == (src / name).read_bytes()  # copied byte for byte
         assert (w, h) == (320, 240)
     assert "12 frames ingested" in capsys.readouterr().out

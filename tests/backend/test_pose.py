@@ -120,7 +120,7 @@ def test_a_hand_held_drive_comes_out_unscaled_with_the_right_up(tmp_path, capsys
     assert a["scale_source"] == "none" and a["up_source"] == "floor_plane" and a["camera_up_deg"] > 20
     assert a["tilt_spread_deg"] > 3 and a["lines_up_deg"] < 1
     up_error = []
-    for idx, name, registered, pose, *_ in frames:
+    for _idx, name, registered, pose, *_ in frames:
         assert registered
         est = np.asarray(pose, float).reshape(3, 4)
         truth = np.linalg.inv(np.loadtxt(tmp_path / "walk" / name.replace(".color.png", ".pose.txt")))

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+
 from data.demo_drive import PATH_LENGTH_M, DriveConfig, generate_version, path_pose
 from data.scene import site_changes
 from perception.labels import Label

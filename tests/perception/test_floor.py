@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+from synthetic import corridor  # tests/support/synthetic.py
 
 from perception.depth import plane_depth, vertical_world_depth
 from perception.floor import bottom_roi, detect_floor, floor_diagnostics
 from perception.image import resize_to_width
 from perception.segmentation import FelzenszwalbSegmenter, Segments, masks_to_segments
-from synthetic import corridor  # tests/support/synthetic.py
 
 
 def _f1(pred: np.ndarray, truth: np.ndarray) -> float:

@@ -7,15 +7,15 @@ import hashlib
 
 import numpy as np
 import pytest
+from synthetic import corridor  # tests/support/synthetic.py
+from tiny_onnx import depth_anything, sam_pair
 
 from perception.backends import BackendConfig, load_depth, load_segmenter
 from perception.depth import SceneHint
 from perception.image import PerceptionError
 from perception.models import ModelSpec, fetch, resolve_model
 from perception.onnx_backends import AmgConfig, DepthAnythingV2, SamAutomaticMaskGenerator
-from perception.pipeline import PerceptionConfig, Perceiver
-from synthetic import corridor  # tests/support/synthetic.py
-from tiny_onnx import depth_anything, sam_pair
+from perception.pipeline import Perceiver, PerceptionConfig
 
 
 def test_depth_anything_converts_inverse_depth_to_depth(tmp_path):

@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from synthetic import corridor  # tests/support/synthetic.py
 
 from perception.depth import SceneHint
 from perception.image import PerceptionError
 from perception.labels import Label
 from perception.overlay import draw_overlay
 from perception.pipeline import Perceiver, PerceptionConfig
-from synthetic import corridor  # tests/support/synthetic.py
 
 
 @pytest.fixture(scope="module")

@@ -6,10 +6,17 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
-
-from perception.vanishing import (PyramidConfig, degrade, depth_vp, edge_vp, fuse_vps,
-                                  pairwise_distance_variance, pyramid_region)
 from synthetic import corridor  # tests/support/synthetic.py
+
+from perception.vanishing import (
+    PyramidConfig,
+    degrade,
+    depth_vp,
+    edge_vp,
+    fuse_vps,
+    pairwise_distance_variance,
+    pyramid_region,
+)
 
 
 @pytest.mark.parametrize("vp", [(352.0, 200.0), (250.0, 260.0)])

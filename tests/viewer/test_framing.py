@@ -62,7 +62,9 @@ def test_the_floor_plan_draws_each_label_where_it_lies_and_the_views_on_it():
     path = np.c_[np.linspace(0.2, 3.8, 20), np.full(20, 0.5)]
     plan = floor_plan(xyz, labels, path, np.zeros(3), np.array([4.0, 2.0, 2.6]), size_px=300, cut_m=2.2)
     assert plan.image.shape[1] == 300 and plan.image.shape[0] < 200  # the longer side is 300 px, x to the right
-    colour = lambda x, y: tuple(plan.image[plan.pixel(np.array([[x, y]]))[0][1], plan.pixel(np.array([[x, y]]))[0][0]])
+    def colour(x, y):
+        (u, v), = plan.pixel(np.array([[x, y]]))
+        return tuple(plan.image[v, u])
     assert colour(2.0, 2.0) == PLAN_COLORS[Label.WALL] and colour(1.0, 1.0) == PLAN_COLORS[Label.OBSTACLE]
     assert colour(3.0, 1.5) == PLAN_COLORS[Label.FLOOR]
     assert colour(0.3, 0.3) == PLAN_COLORS[Label.FLOOR]  # the ceiling above the cut is not drawn

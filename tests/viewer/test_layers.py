@@ -80,7 +80,8 @@ def test_project_and_the_frame_filters():
               FrameInfo(1, None, 640, 480, True, verdicts={"gap": True, "dispersion": False, "depth": False,
                                                            "fused": False}),
               FrameInfo(2, None, 640, 480, False, "no matches")]
-    pick = lambda name, reviews={}: [f.idx for f in frame_filter(name, frames, reviews)]
+    def pick(name, reviews=None):
+        return [f.idx for f in frame_filter(name, frames, reviews or {})]
     assert pick("all frames") == [0, 1, 2] and pick("obstacle verdict") == [0]
     assert pick("modules disagree") == [1] and pick("unregistered") == [2]
     reviews = {0: {"verdict": "false_positive"}, 1: {"verdict": "false_negative"}, 2: {"verdict": "wrong_label"}}
