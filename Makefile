@@ -12,6 +12,10 @@ demo: setup
 test: setup lint
 	$(VENV)/bin/python -m pytest $(PYTEST_ARGS)
 
+# Every stage timed from scratch on the demo drive (BENCH_ARGS='--sequence DIR' adds real ones).
+bench: setup
+	$(VENV)/bin/mapreview --workspace $(WORKSPACE) bench --json bench.json $(BENCH_ARGS)
+
 lint: setup
 	$(VENV)/bin/ruff check .
 

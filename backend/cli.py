@@ -68,6 +68,31 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench(args: argparse.Namespace) -> int:
+    from backend.bench import format_bench, run_bench
+    from backend.demo import ensure_demo_drive
+    from backend.evaluate import link_frames, read_sequence
+    from data.demo_drive import make_site
+
+    ws = Workspace.resolve(args.workspace)
+    cfg = _drive_config(args)
+    drive, site = ensure_demo_drive(ws, cfg), make_site(cfg)
+    drives = [(f"bench-{site.name}", [(v, drive / v) for v in site.layout.versions])]
+    for folder in args.sequence:
+        folder = Path(folder).expanduser().resolve()
+        seq = read_sequence(folder, limit=args.limit)
+        images = link_frames(seq, ws.sources_dir / f"bench-{folder.name}")
+        k_file = images / "camera-intrinsics.txt"
+        if (folder / k_file.name).exists() and not k_file.exists():  # the pose stage reads K beside the frames
+            k_file.symlink_to(folder / k_file.name)
+        drives.append((f"bench-{folder.name}", [("v1", images)]))
+    result = run_bench(ws, drives)
+    print(format_bench(result))
+    if args.json:
+        Path(args.json).write_text(json.dumps(result.to_dict(), indent=1))
+    return 0
+
+
 def cmd_view(args: argparse.Namespace) -> int:
     from viewer.app import serve
 
@@ -377,6 +402,16 @@ def build_parser() -> argparse.ArgumentParser:
     def view_options(p: argparse.ArgumentParser) -> None:
         p.add_argument("--host", default="127.0.0.1", help="address to serve on (0.0.0.0: every interface)")
         p.add_argument("--port", type=int, default=8080, help="port to serve on (default 8080)")
+
+    p = sub.add_parser("bench", parents=[common],
+                       help="time every stage, from scratch, on the demo drive (and on real sequences): seconds per "
+                            "frame, peak memory, threads, machine, package versions")
+    drive_options(p)
+    p.add_argument("--sequence", action="append", default=[], metavar="DIR",
+                   help="also a sequence folder of frame-N.color.* (e.g. ../shared/data/7scenes-redkitchen); repeatable")
+    p.add_argument("--limit", type=int, default=100, help="at most this many frames of each sequence (default 100)")
+    p.add_argument("--json", metavar="PATH", help="write the figures as JSON")
+    p.set_defaults(func=cmd_bench)
 
     p = sub.add_parser("demo", parents=[common], help="generate the demo site (two versions), ingest and process it")
     drive_options(p)
