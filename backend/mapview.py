@@ -154,6 +154,14 @@ def load_map_view(workspace: Workspace, site: str, version: str) -> MapView:
                    boundaries, row[2] if row else None, row[3] if row else None, alignment)
 
 
+def map_runs(workspace: Workspace) -> dict[tuple[str, str], int]:
+    """(site, version) -> the run id of the fuse stage that made its map, for every version with one."""
+    with workspace.store().reader() as con:
+        rows = con.execute("SELECT s.name, v.name, m.run_id FROM maps m JOIN versions v USING (version_id) "
+                           "JOIN sites s USING (site_id)").fetchall()
+    return {(site, version): int(run) for site, version, run in rows}
+
+
 def map_run(workspace: Workspace, site: str, version: str) -> int | None:
     """The run id of the fuse stage that made site/version's map (None: no map yet)."""
     with workspace.store().version_reader(site, version) as (con, vid):

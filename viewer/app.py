@@ -23,7 +23,7 @@ from scipy.spatial import cKDTree
 from backend.errors import MapreviewError
 from backend.export import matte_mesh
 from backend.lod import decimate, simplify_mesh
-from backend.mapview import MapView, list_versions, load_map_view, map_run
+from backend.mapview import MapView, list_versions, load_map_view, map_run, map_runs
 from backend.plyio import PlyMap
 from backend.review import (
     Annotation,
@@ -189,6 +189,8 @@ class Viewer:
         self._lock = threading.Lock()
         self.sessions: dict[int, Session] = {}
         self._revisions: dict[tuple[str, str], tuple] = {}
+        #: What the store holds: site -> versions with frames, and (site, version) -> its map's run.
+        self.catalog: tuple[dict[str, list[str]], dict[tuple[str, str], int]] = (versions, map_runs(workspace))
         #: Comparisons opened by some browser (:func:`viewer.compare.open_comparison`'s cache).
         self.comparisons: dict[tuple, object] = {}
         self.comparison_lock = threading.Lock()
@@ -244,6 +246,7 @@ class Viewer:
 
     def _poll(self) -> None:
         while not self._stop.wait(self.poll_s):
+            self._poll_catalog()
             shown = {(s.loaded.view.site, s.loaded.view.version) for s in list(self.sessions.values()) if s.loaded}
             for key in shown:
                 try:
@@ -254,6 +257,23 @@ class Viewer:
                 if self._revisions.get(key, rev) != rev:
                     self.annotations_changed(*key)
                 self._revisions[key] = rev
+
+    def _poll_catalog(self) -> None:
+        """Tell every browser when a version was added or a map made or fused again (by a
+        ``process`` or ``compare`` running beside the viewer)."""
+        try:
+            now = (self.versions(), map_runs(self.workspace))
+        except MapreviewError as exc:  # the store is busy (a long write elsewhere): next time
+            log.warning("version poll: %s", exc)
+            return
+        before, self.catalog = self.catalog, now
+        if now == before:
+            return
+        for s in list(self.sessions.values()):
+            try:
+                s.catalog_changed(before, now)
+            except Exception as exc:  # noqa: BLE001 -- one browser's failure (e.g. it just left) must not stop the others
+                log.warning("versions not updated for client %s: %s", s.client.client_id, exc)
 
     def stop(self) -> None:
         self._stop.set()

@@ -166,6 +166,26 @@ class Session:
         self.open_version()
         self.compare.site_changed()
 
+    def catalog_changed(self, before: tuple[dict[str, list[str]], dict[tuple[str, str], int]],
+                        now: tuple[dict[str, list[str]], dict[tuple[str, str], int]]) -> None:
+        """The store changed under the viewer (:meth:`viewer.app.Viewer._poll_catalog`; each a
+        (site -> versions, (site, version) -> map run) pair): the dropdowns list what is there
+        now, the shown map is read again when it was fused again (the camera stays), and a new
+        map elsewhere is announced."""
+        versions, runs = now
+        site, version = self.site.value, self.version.value
+        # Assigned options keep the value they hold (a value that is gone becomes the first option).
+        if versions and self.site.options != tuple(versions):
+            self.site.options = list(versions)
+        if versions.get(site) and self.version.options != tuple(versions[site]):
+            self.version.options = versions[site]
+        for key in sorted(runs.keys() - before[1].keys()):
+            if key != (site, version):
+                self.notify("A new map is ready", f"{key[0]}/{key[1]}: pick it under Site and Version")
+        if runs.get((site, version)) != before[1].get((site, version)):
+            self.notify("The map was updated", f"{site}/{version} was processed again; showing the new map")
+            self.open_version()
+
     def show_version(self, site: str, version: str) -> None:
         """Switch this browser to site/version (as the dropdowns would), when not shown already."""
         if self.site.value != site:
