@@ -3,7 +3,7 @@ the compare stage: each site's per-point analysis (the slow part) is made once u
 registration and cached, then ``change_objects`` runs per setting.
 
     .venv/bin/python benchmarks/change_objects.py W1:random-1 W2:random-2 ... \\
-        [--set min_similarity=0.4 --set max_move_m=4] [--cache DIR]
+        [--set min_similarity=0.4 --set max_move_m=4] [--cache DIR] [--pairs] [--false]
 
 Prints, per site and in total over the sites: true (observable) changes, found, correctly
 typed, false objects (and per 10 m), unobserved places reported. Sites come from
@@ -20,10 +20,10 @@ from dataclasses import fields, replace
 from pathlib import Path
 
 from backend.compare import load_analysis, load_comparison, load_views, open_drive
-from backend.evaluate_changes import change_truth
+from backend.evaluate_changes import _match, _object_places, change_truth
 from backend.workspace import Workspace
 from reconstruction.appearance import AppearanceConfig, SameObject
-from reconstruction.changes import ChangeConfig, change_objects
+from reconstruction.changes import ChangeConfig, change_objects, similarity
 
 #: The settings the per-point analysis depends on (the cache is kept per their values).
 ANALYSIS_FIELDS = ("voxel_m", "depth_tol_m", "depth_tol_rel", "depth_max_m", "min_free_votes", "free_ratio",
@@ -43,6 +43,9 @@ def main() -> None:
     ap.add_argument("--geometry", action="store_true",
                     help="pair moves by shape and look alone, without the objects' images")
     ap.add_argument("--min-matches", type=int, default=AppearanceConfig().min_matches)
+    ap.add_argument("--pairs", action="store_true",
+                    help="print each removed/added pair the images were asked about: their agreeing matches, their "
+                         "shape-and-look similarity, and the true changes they overlap")
     args = ap.parse_args()
     types = {f.name: f.type for f in fields(ChangeConfig)}
     changes = {}
@@ -78,6 +81,8 @@ def main() -> None:
                 drives = [stack.enter_context(open_drive(ws, site, v)) for v in (truth.version_a, truth.version_b)]
                 views = load_views(ws, site, truth.version_a, truth.version_b, comp.a_from_b)
                 same = SameObject(*drives, *views, replace(AppearanceConfig(), min_matches=args.min_matches))
+                if args.pairs:
+                    same = _printing(same, truth)
             objects = change_objects(analysis, cfg, same)
         r = truth.score(objects)
         for k in total:
@@ -100,6 +105,23 @@ def main() -> None:
           f"({total['false_changes'] / max(total['driven_m'], 1e-9) * 10:.2f} per 10 m), "
           f"unobserved reported {total['unobserved_reported']:.0f}   settings: {changes or 'defaults'}, moves by "
           + ("shape and look" if args.geometry else f"images (>= {args.min_matches} matches), then shape and look"))
+
+
+def _printing(same: SameObject, truth):
+    """``same``, printing each pair it is asked about with the true changes each side overlaps."""
+    def truly(o) -> str:
+        op = _object_places(o)
+        hits = [f"{ch['object']}:{ch['change']}" for ch, places in zip(truth.changes, truth.places)
+                if any(s in op and _match(op[s], p) for s, p in places.items())]
+        return "/".join(hits) or "nothing"
+
+    def ask(removed, added) -> int:
+        n = same(removed, added)
+        print(f"    removed {truly(removed)} & added {truly(added)} ({removed.label}): image matches {n}, "
+              f"similarity {similarity(removed, added):.2f}")
+        return n
+
+    return ask
 
 
 if __name__ == "__main__":
