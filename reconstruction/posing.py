@@ -118,13 +118,18 @@ def _aligned(model: SparseModel, order: list[int], timestamps: list[float | None
 def _wrong_registrations(model: SparseModel, timestamps: list[float | None] | None, alignment: AlignConfig,
                          lines: dict[int, FrameLines]) -> tuple[dict[int, str], tuple[list[int], Alignment, np.ndarray]]:
     """Frames of ``model`` whose pose is off the drive's path, with why: a jump off the path
-    (:func:`off_path`), and on a robot drive (scale from the camera height) a climb or drop no
-    robot makes (:func:`steep_segments`, on the cameras left by the first test). Also the
+    (:func:`off_path`), a run of frames a jump away from the rest (:func:`detached_runs`), and on
+    a robot drive (scale from the camera height) a climb or drop no robot makes
+    (:func:`steep_segments`, on the cameras left by the first two tests). Also the
     frames left by the first test with their alignment (:func:`_aligned`): the drive's, when
     the second finds none."""
     order = sorted(model.cam_from_world)
-    jumps = off_path(camera_centers(np.stack([model.cam_from_world[i] for i in order])), np.array(order))
-    wrong = {i: f"{jump:.0f} steps from its neighbours" for i, jump in zip(order, jumps) if jump is not None}
+    centres = camera_centers(np.stack([model.cam_from_world[i] for i in order]))
+    wrong = {i: f"{jump:.0f} steps from its neighbours" for i, jump in zip(order, off_path(centres, np.array(order)))
+             if jump is not None}
+    for i, why in zip(order, detached_runs(centres, np.array(order))):
+        if why is not None:
+            wrong.setdefault(i, why)
     order = [i for i in order if i not in wrong]
     a, cams = _aligned(model, order, timestamps, alignment, lines)
     if a.scale_source == "camera_height":  # a robot's fixed mount: the camera cannot climb or drop steeply
@@ -169,26 +174,63 @@ def off_path(centres: np.ndarray, idx: np.ndarray, max_steps: float = 3.0) -> li
 def steep_segments(centres: np.ndarray, camera_height: float, max_grade: float = 0.35) -> list[str | None]:
     """Cameras of a robot drive (fixed camera height) cut off from the drive by a step no robot
     makes: a climb or drop steeper than ``max_grade`` (35 %: car-park ramps have 10-20 %) by
-    more than a third of the camera height. The steps split the drive into runs; the longest is
-    the drive, and walking out from it a run whose nearest camera lies within that grade of the
-    last camera kept is kept too (one bad camera between two good runs leaves both).
+    more than a third of the camera height (:func:`_cut_off`: one bad camera between two good
+    runs leaves both).
 
     Args:
         centres: (N, 3) camera centres in drive order, metres, Z up.
     Returns:
         Per camera, None, or why it is off the path.
     """
+    def steep(a: int, b: int) -> str | None:
+        rise = abs(float(centres[b, 2] - centres[a, 2]))
+        run = float(np.linalg.norm(centres[b, :2] - centres[a, :2]))
+        if rise > camera_height / 3 and rise > max_grade * run:
+            return (f"{rise:.2f} m higher or lower than the drive's camera {abs(b - a)} frame(s) away: steeper "
+                    f"than a robot drives")
+        return None
+
+    return _cut_off(len(centres), steep)
+
+
+def detached_runs(centres: np.ndarray, idx: np.ndarray, max_steps: float = 3.0) -> list[str | None]:
+    """Cameras cut off from the drive by a jump: a step between consecutive cameras longer than
+    ``max_steps`` times the drive's median step per frame (times the frames between). Several
+    frames posed wrongly together (the last frames of a drive that ends in a turn: 0.9 m off and
+    23 degrees turned, each consistent with the other) escape :func:`off_path`, which compares a
+    camera with its neighbours; here they are one run a jump away from the rest (:func:`_cut_off`).
+
+    Args:
+        centres: (N, 3) camera centres in drive order (any units); idx: (N,) their frame indices.
+    Returns:
+        Per camera, None, or why it is off the path.
+    """
     n = len(centres)
+    if n < 5:
+        return [None] * n
+    steps = np.linalg.norm(np.diff(centres, axis=0), axis=1) / np.maximum(np.diff(idx), 1)
+    step = float(np.median(steps))
+
+    def jump(a: int, b: int) -> str | None:
+        frames = max(abs(int(idx[b]) - int(idx[a])), 1)
+        length = float(np.linalg.norm(centres[b] - centres[a]))
+        if step > 0 and length > max_steps * step * frames:
+            return f"{length / step:.0f} steps from the drive's camera {frames} frame(s) away"
+        return None
+
+    return _cut_off(n, jump)
+
+
+def _cut_off(n: int, broken: Callable[[int, int], str | None]) -> list[str | None]:
+    """Cameras 0..n-1 (drive order) cut off from the drive where ``broken(a, b)`` says why the
+    step from camera a to camera b cannot be driven. The broken steps between consecutive cameras
+    split the drive into runs; the longest is the drive, and walking out from it, a run whose
+    nearest camera can be reached from the last camera kept is kept too (one bad camera between
+    two good runs leaves both); the others are cut off, each with the reason."""
     out: list[str | None] = [None] * n
     if n < 3:
         return out
-
-    def steep(a: int, b: int) -> float | None:
-        rise = abs(float(centres[b, 2] - centres[a, 2]))
-        run = float(np.linalg.norm(centres[b, :2] - centres[a, :2]))
-        return rise if rise > camera_height / 3 and rise > max_grade * run else None
-
-    cuts = [k for k in range(1, n) if steep(k - 1, k) is not None]
+    cuts = [k for k in range(1, n) if broken(k - 1, k) is not None]
     if not cuts:
         return out
     runs = [(a, b) for a, b in zip([0, *cuts], [*cuts, n])]
@@ -199,12 +241,11 @@ def steep_segments(centres: np.ndarray, camera_height: float, max_grade: float =
         while 0 <= r < len(runs):
             a, b = runs[r]
             near = b - 1 if direction < 0 else a
-            rise = steep(last, near)
-            if rise is None:
+            why = broken(last, near)
+            if why is None:
                 last = a if direction < 0 else b - 1
             else:
                 for k in range(a, b):
-                    out[k] = (f"{rise:.2f} m higher or lower than the drive's camera {abs(near - last)} frame(s) "
-                              f"away: steeper than a robot drives")
+                    out[k] = why
             r += direction
     return out

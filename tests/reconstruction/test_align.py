@@ -170,6 +170,27 @@ def test_off_path_finds_a_camera_that_jumps_and_spares_turns_ramps_and_gaps():
     assert off_path(uneven, np.arange(20)) == [None] * 20
 
 
+def test_detached_runs_cut_off_frames_posed_wrongly_together_and_spare_gaps_and_single_outliers():
+    from reconstruction.posing import detached_runs, off_path
+
+    t = np.arange(24.0)
+    line = np.c_[t * 0.28, np.zeros(24), np.full(24, 0.3)]
+    assert detached_runs(line, np.arange(24)) == [None] * 24
+    tail = line.copy()  # the last two frames 0.9 m off, together (seen at a drive's final turn)
+    tail[22:] += [0.85, -0.1, -0.25]
+    assert [k for k, f in enumerate(off_path(tail, np.arange(24))) if f] == [22]  # the neighbour test sees one
+    found = detached_runs(tail, np.arange(24))
+    assert [k for k, f in enumerate(found) if f] == [22, 23] and "steps from the drive's camera" in found[22]
+    start = line.copy()  # likewise the first three
+    start[:3, 1] += 1.2
+    assert [k for k, f in enumerate(detached_runs(start, np.arange(24))) if f] == [0, 1, 2]
+    one = line.copy()  # one bad camera in the middle: only it goes, the rest of the drive rejoins
+    one[12, 2] = 1.5
+    assert [k for k, f in enumerate(detached_runs(one, np.arange(24))) if f] == [12]
+    kept = np.r_[0:8, 14:24]  # six frames missing: a longer step there is no jump
+    assert detached_runs(line[kept], kept) == [None] * len(kept)
+
+
 def test_steep_segments_cut_off_what_a_robot_cannot_climb_and_keep_ramps():
     from reconstruction.posing import steep_segments
 
