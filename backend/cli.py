@@ -10,7 +10,9 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import sys
+import threading
 import traceback
 from pathlib import Path
 
@@ -569,7 +571,19 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _quiet_sigterm() -> None:
+    """pycolmap installs glog's failure handler on import, and it answers SIGTERM with a stack
+    dump ("*** SIGTERM received ..."). Restore the default action: SIGTERM ends the process at
+    once and quietly (exit status 143). Nothing stored is harmed: every stage commits in one
+    transaction, and worker processes die with their parent (:mod:`backend.workers`)."""
+    import pycolmap  # noqa: F401 -- its handler must be in place before it is replaced
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
 def main(argv: list[str] | None = None) -> int:
+    _quiet_sigterm()
     args = build_parser().parse_args(argv)
     args.workspace = getattr(args, "workspace", None)
     args.debug = getattr(args, "debug", False)

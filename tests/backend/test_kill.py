@@ -114,3 +114,29 @@ def test_workers_die_with_a_killed_parent(tmp_path):
               for p in pids):
         assert time.monotonic() < deadline, f"workers {pids} outlived their killed parent"
         time.sleep(0.1)
+
+
+def test_sigterm_during_sfm_ends_quietly_and_the_stage_runs_again(tmp_path, small_drive):
+    # pycolmap's glog handler used to answer SIGTERM with a stack dump ("*** SIGTERM received").
+    ws = tmp_path / "ws"
+    assert main(["--workspace", str(ws), "ingest", "s", "v1", str(small_drive / "v1"), "--fps", "0"]) == 0
+    colmap = Workspace(ws).version_dir("s", "v1") / "colmap"
+    proc = subprocess.Popen([sys.executable, "-m", "backend.cli", "--workspace", str(ws), "process", "s", "v1",
+                             "--until", "pose"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while not list(colmap.glob("**/database.db")):  # inside pycolmap: extracting features
+            assert proc.poll() is None and time.monotonic() < deadline, "pose finished or never started SfM"
+            time.sleep(0.02)
+        time.sleep(0.5)
+        proc.terminate()
+        _, err = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == -signal.SIGTERM
+    assert "SIGTERM" not in err and "***" not in err and "Traceback" not in err, err
+    with Workspace(ws).store().reader() as con:
+        assert con.execute("SELECT stage FROM runs ORDER BY run_id").fetchall() == [("ingest",)]
+    assert main(["--workspace", str(ws), "process", "s", "v1", "--until", "pose"]) == 0
+    with Workspace(ws).store().reader() as con:
+        assert con.execute("SELECT count(*) FROM frames WHERE registered").fetchone() == (48,)
