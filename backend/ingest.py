@@ -31,6 +31,7 @@ from reconstruction.frames import (
     FrameSourceError,
     Skipped,
     reject_blurred,
+    reject_duplicates,
     scan_image_folder,
     scan_video,
     subsample_by_time,
@@ -202,10 +203,11 @@ def _extract(ctx: StageContext, source: Path, kind: str, staging: Path) -> tuple
             extra = {"decoded_windows": len(candidates)}
     except FrameSourceError as exc:
         raise MapreviewError(str(exc)) from None
+    candidates, duplicates = reject_duplicates(candidates)
     kept, blurred = reject_blurred(candidates, cfg.blur_ratio)
     if cfg.max_frames is not None:
         kept = kept[: cfg.max_frames]
-    skipped += blurred
+    skipped += duplicates + blurred
     if not kept:
         raise MapreviewError(f"{source}: no frames left after blur rejection (blur_ratio={cfg.blur_ratio})")
     with ctx.progress(len(kept), "copying frames") as bar:

@@ -9,6 +9,7 @@ was left out, and why).
 
 from __future__ import annotations
 
+import hashlib
 import re
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -48,6 +49,7 @@ class Candidate:
     #: For images: the source file, copied as-is. For videos: the decoded BGR frame.
     path: Path | None = None
     pixels: np.ndarray | None = None
+    digest: str = ""  #: of the decoded pixels (:func:`pixel_digest`): the same image, the same digest
 
 
 def sharpness(image_bgr: np.ndarray) -> float:
@@ -57,6 +59,12 @@ def sharpness(image_bgr: np.ndarray) -> float:
     if scale < 1:
         grey = cv2.resize(grey, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
     return float(cv2.Laplacian(grey, cv2.CV_64F).var())
+
+
+def pixel_digest(image: np.ndarray) -> str:
+    """A hash of an image's decoded pixels and shape (two files of one image agree)."""
+    return hashlib.blake2b(np.ascontiguousarray(image).tobytes() + repr(image.shape).encode(),
+                           digest_size=16).hexdigest()
 
 
 def _natural_key(name: str) -> list:
@@ -139,7 +147,7 @@ def scan_image_folder(folder: Path, progress: Callable[[int], None] | None = Non
             skipped.append(Skipped(p.name, str(exc).split(": ", 1)[1]))
             continue
         candidates.append(Candidate(p.name, times.get(p.name), sharpness(image), image.shape[1], image.shape[0],
-                                    path=p))
+                                    path=p, digest=pixel_digest(image)))
         if progress:
             progress(1)
     if not candidates:
@@ -198,7 +206,7 @@ def scan_video(path: Path, fps: float, skipped: list[Skipped],
             s = sharpness(frame)
             if best is None or s > best.sharpness:
                 best = Candidate(f"{path.name}@frame {n}", n / video_fps, s, frame.shape[1], frame.shape[0],
-                                 pixels=frame)
+                                 pixels=frame, digest=pixel_digest(frame))
             if progress:
                 progress(1)
     finally:
@@ -240,6 +248,20 @@ def subsample_by_time(candidates: list[Candidate], fps: float) -> list[Candidate
         if key not in best or c.sharpness > best[key].sharpness:
             best[key] = c
     return [best[k] for k in sorted(best)]
+
+
+def reject_duplicates(candidates: list[Candidate]) -> tuple[list[Candidate], list[Skipped]]:
+    """Drop frames whose pixels are those of an earlier frame kept (a copied file, a video that
+    repeats frames): the same image twice has no motion between its copies for SfM to use."""
+    first: dict[str, str] = {}
+    kept, skipped = [], []
+    for c in candidates:
+        if c.digest and c.digest in first:
+            skipped.append(Skipped(c.name, f"the same image as {first[c.digest]} (a duplicate frame)"))
+        else:
+            first.setdefault(c.digest, c.name)
+            kept.append(c)
+    return kept, skipped
 
 
 def reject_blurred(candidates: list[Candidate], ratio: float, window: int = 9) -> tuple[list[Candidate], list[Skipped]]:

@@ -111,6 +111,23 @@ def test_corrupt_and_non_image_files_are_skipped_by_name(tmp_path, capsys):
     assert [f[2] for f in _frames(ws)] == ["img_0.jpg", "img_1.jpg", "img_2.jpg", "img_5.jpg"]
 
 
+def test_duplicate_frames_are_skipped_naming_the_frame_they_repeat(tmp_path, capsys):
+    # A stopped robot's repeated frames or a copied file: the same pixels (here one as PNG, one as
+    # a byte-identical copy) give SfM no motion; a frame that differs in one pixel is kept.
+    src = _folder(tmp_path / "drive", 4, suffix=".png")
+    (src / "img_4.png").write_bytes((src / "img_1.png").read_bytes())
+    cv2.imwrite(str(src / "img_5.png"), _image(1))  # written again: the same pixels
+    almost = _image(1)
+    almost[0, 0] += 1
+    cv2.imwrite(str(src / "img_6.png"), almost)
+    ws = tmp_path / "ws"
+    assert _ingest(ws, "s", "v1", str(src), "--blur-ratio", "0") == 0
+    err = capsys.readouterr().err
+    assert "img_4.png: the same image as img_1.png (a duplicate frame)" in err
+    assert "img_5.png: the same image as img_1.png" in err
+    assert [f[2] for f in _frames(ws)] == ["img_0.png", "img_1.png", "img_2.png", "img_3.png", "img_6.png"]
+
+
 @pytest.mark.parametrize("case", ["missing", "empty", "only_text", "mixed_sizes", "bad_video", "single_image",
                                   "tiny_images"])
 def test_bad_input_gives_one_clear_error_and_stores_nothing(tmp_path, capsys, case):
