@@ -263,6 +263,11 @@ MIGRATIONS += (
         "DROP TABLE reviews",
         "ALTER TABLE reviews_v5 RENAME TO reviews",
     )),
+    Migration(6, "annotations carry a revision: an edit made on an older one is refused, not lost", (
+        # 1 when created, one more with each save or deletion (backend.review.save_annotation).
+        "ALTER TABLE annotations ADD COLUMN revision INTEGER DEFAULT 1",
+        "UPDATE annotations SET revision = 1",
+    )),
 )
 
 LATEST = MIGRATIONS[-1].version

@@ -105,6 +105,9 @@ class Annotation:
     change_id: int | None = None
     #: What a BCF import kept of the topic (its files, original GUID and status); None otherwise.
     bcf: dict | None = None
+    #: The stored revision this copy was read at (1 when created, one more per save); 0: not read
+    #: from the store (a new annotation, or a BCF topic imported again, which replaces it).
+    revision: int = 0
 
     def check(self) -> None:
         """Raise MapreviewError naming what is wrong with this annotation."""
@@ -134,10 +137,30 @@ def path_length(points: np.ndarray, closed: bool = False) -> float:
     return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
 
 
+class EditConflict(MapreviewError):
+    """An edit or deletion of an annotation read at an older revision than the store's: somebody
+    else changed or deleted it meanwhile (the message says who and when)."""
+
+
+def _conflict(con, ann_id: str, read_at: int, action: str) -> EditConflict:
+    title, author, when, revision, deleted = con.execute(
+        "SELECT title, author, updated_at, revision, deleted_at FROM annotations WHERE annotation_id = ?",
+        [ann_id]).fetchone()
+    what = f"deleted at {deleted:%H:%M:%S} UTC" if deleted is not None else \
+        f"changed by {author} at {when:%H:%M:%S} UTC (revision {revision})"
+    return EditConflict(f"'{title}' was {what} after you opened it (revision {read_at}); your {action} was not saved")
+
+
 def save_annotation(workspace: Workspace, site: str, version: str, ann: Annotation, *,
                     keep_times: bool = False) -> Annotation:
-    """Insert or update (by ``annotation_id``) an annotation; returns it with its times set
-    (``keep_times``: the annotation's own creation / modification times, as a BCF import has them)."""
+    """Insert or update (by ``annotation_id``) an annotation; returns it with its times and its
+    new revision set (``keep_times``: the annotation's own creation / modification times, as a
+    BCF import has them).
+
+    Raises:
+        EditConflict: ``ann`` was read at a revision (> 0) older than the store's (somebody
+            else saved or deleted it since); nothing is written.
+    """
     ann.check()
     store = workspace.store()
     now = utcnow()
@@ -145,12 +168,14 @@ def save_annotation(workspace: Workspace, site: str, version: str, ann: Annotati
     updated = ann.updated_at if keep_times and ann.updated_at else (created if keep_times else now)
     with store.transaction() as con:
         vid = store.require_version(con, site, version)
-        old = con.execute("SELECT created_at, version_id FROM annotations WHERE annotation_id = ?",
-                          [ann.annotation_id]).fetchone()
+        old = con.execute("SELECT created_at, version_id, revision, deleted_at FROM annotations "
+                          "WHERE annotation_id = ?", [ann.annotation_id]).fetchone()
         if old is not None and old[1] != vid:
             other = con.execute("SELECT s.name, v.name FROM versions v JOIN sites s USING (site_id) "
                                 "WHERE v.version_id = ?", [old[1]]).fetchone()
             raise MapreviewError(f"annotation {ann.annotation_id} belongs to {other[0]}/{other[1]}, not {site}/{version}")
+        if old is not None and ann.revision and (old[2] != ann.revision or old[3] is not None):
+            raise _conflict(con, ann.annotation_id, ann.revision, "edit")
         values = [ann.kind, json.dumps(ann.points), ann.title.strip(), ann.note, ann.status, ann.category,
                   ann.author.strip(), json.dumps(ann.camera) if ann.camera else None, ann.compare_version,
                   ann.change_id, json.dumps(ann.bcf) if ann.bcf else None]
@@ -159,40 +184,54 @@ def save_annotation(workspace: Workspace, site: str, version: str, ann: Annotati
                         "category, author, camera, compare_version, change_id, bcf, created_at, updated_at) "
                         "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                         [ann.annotation_id, vid, *values, created, updated])
-            ann.created_at = created
+            ann.created_at, ann.revision = created, 1
         else:
             con.execute("UPDATE annotations SET kind = ?, points = ?, title = ?, note = ?, status = ?, category = ?, "
                         "author = ?, camera = ?, compare_version = ?, change_id = ?, bcf = ?, updated_at = ?, "
-                        "deleted_at = NULL WHERE annotation_id = ?", [*values, updated, ann.annotation_id])
+                        "deleted_at = NULL, revision = ? WHERE annotation_id = ?",
+                        [*values, updated, old[2] + 1, ann.annotation_id])
             ann.created_at = created if keep_times else old[0]
+            ann.revision = old[2] + 1
     ann.updated_at = updated
     return ann
 
 
-def delete_annotation(workspace: Workspace, site: str, version: str, annotation_id: str) -> None:
-    """Mark an annotation deleted (it stays in the store, out of every list)."""
+def delete_annotation(workspace: Workspace, site: str, version: str, annotation_id: str,
+                      revision: int = 0) -> None:
+    """Mark an annotation deleted (it stays in the store, out of every list).
+
+    Raises:
+        EditConflict: ``revision`` (> 0: the one the deleter saw) is older than the store's.
+    """
     store = workspace.store()
     now = utcnow()
     with store.transaction() as con:
         vid = store.require_version(con, site, version)
-        n = con.execute("UPDATE annotations SET deleted_at = ?, updated_at = ? WHERE annotation_id = ? "
-                        "AND version_id = ? AND deleted_at IS NULL RETURNING 1",
-                        [now, now, annotation_id, vid]).fetchall()
-        if not n:
+        row = con.execute("SELECT title, revision FROM annotations WHERE annotation_id = ? AND version_id = ? "
+                          "AND deleted_at IS NULL", [annotation_id, vid]).fetchone()
+        if row is None:
+            gone = con.execute("SELECT 1 FROM annotations WHERE annotation_id = ? AND version_id = ?",
+                               [annotation_id, vid]).fetchone()
+            if gone is not None and revision:
+                raise _conflict(con, annotation_id, revision, "deletion")
             raise MapreviewError(f"{site}/{version} has no annotation {annotation_id}")
+        if revision and row[1] != revision:
+            raise _conflict(con, annotation_id, revision, "deletion")
+        con.execute("UPDATE annotations SET deleted_at = ?, updated_at = ?, revision = revision + 1 "
+                    "WHERE annotation_id = ?", [now, now, annotation_id])
 
 
 def list_annotations(workspace: Workspace, site: str, version: str, status: str | None = None) -> list[Annotation]:
     """The version's annotations (oldest first), optionally of one status."""
     with workspace.store().version_reader(site, version) as (con, vid):
         rows = con.execute("SELECT annotation_id, kind, points, title, note, status, category, author, camera, "
-                           "created_at, updated_at, compare_version, change_id, bcf FROM annotations "
+                           "created_at, updated_at, compare_version, change_id, bcf, revision FROM annotations "
                            "WHERE version_id = ? AND deleted_at IS NULL AND (? IS NULL OR status = ?) "
                            "ORDER BY created_at, annotation_id", [vid, status, status]).fetchall()
     return [Annotation(kind=k, points=json.loads(p), title=t, author=a, note=n or "", status=s, category=c,
                        camera=json.loads(cam) if cam else None, annotation_id=i, created_at=ca, updated_at=ua,
-                       compare_version=cv, change_id=ci, bcf=json.loads(b) if b else None)
-            for i, k, p, t, n, s, c, a, cam, ca, ua, cv, ci, b in rows]
+                       compare_version=cv, change_id=ci, bcf=json.loads(b) if b else None, revision=r)
+            for i, k, p, t, n, s, c, a, cam, ca, ua, cv, ci, b, r in rows]
 
 
 def annotations_revision(workspace: Workspace, site: str, version: str) -> tuple:

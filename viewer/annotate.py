@@ -17,6 +17,7 @@ from backend.review import (
     KINDS,
     STATUSES,
     Annotation,
+    EditConflict,
     delete_annotation,
     path_length,
     save_annotation,
@@ -165,6 +166,9 @@ class AnnotatePanel:
             ann.compare_version, ann.change_id = self.link[2], self.link[3]
         try:
             save_annotation(s.viewer.workspace, lm.view.site, lm.view.version, ann)
+        except EditConflict as exc:
+            self._show_conflict(ann.annotation_id, "Your edit was not saved", str(exc))
+            return None
         except MapreviewError as exc:
             s.notify("Annotation not saved", str(exc), error=True)
             return None
@@ -254,11 +258,31 @@ class AnnotatePanel:
             s.fly_to(a.camera["position"], a.camera["look_at"], a.camera.get("up", (0, 0, 1)))
         elif action == "delete":
             try:
-                delete_annotation(s.viewer.workspace, s.loaded.view.site, s.loaded.view.version, a.annotation_id)
+                delete_annotation(s.viewer.workspace, s.loaded.view.site, s.loaded.view.version, a.annotation_id,
+                                  a.revision)
+            except EditConflict as exc:
+                self._show_conflict(a.annotation_id, "Not deleted", str(exc))
+                return
             except MapreviewError as exc:
                 s.notify("Not deleted", str(exc), error=True)
                 return
             s.viewer.annotations_changed(s.loaded.view.site, s.loaded.view.version)
+
+    def _show_conflict(self, annotation_id: str, title: str, why: str) -> None:
+        """Somebody else changed (or deleted) the annotation first: say so, and show theirs. An
+        edit in progress continues from their version (the fields keep what this user typed;
+        saving again applies it over theirs)."""
+        s = self.session
+        s.notify(title, why + ". Their version is shown; save again to apply yours over it.", error=True)
+        self.refresh()
+        theirs = next((a for a in self.annotations if a.annotation_id == annotation_id), None)
+        if theirs is not None:
+            self.pick.value = self._name(theirs)
+            self._describe()
+            if self.editing is not None and self.editing.annotation_id == annotation_id:
+                self.editing.revision = theirs.revision
+        else:
+            self.editing = None
 
 
 def _segments(points: np.ndarray, closed: bool) -> np.ndarray:

@@ -8,6 +8,7 @@ import pytest
 from backend.errors import MapreviewError
 from backend.review import (
     Annotation,
+    EditConflict,
     add_review,
     annotations_revision,
     delete_annotation,
@@ -87,6 +88,30 @@ def test_annotations_are_saved_updated_and_deleted(ws):
     assert list_annotations(ws, "site", "v1") == []
     with pytest.raises(MapreviewError, match="no annotation"):
         delete_annotation(ws, "site", "v1", again.annotation_id)
+
+
+def test_an_edit_of_an_annotation_someone_changed_meanwhile_is_refused_not_lost(ws):
+    save_annotation(ws, "site", "v1", Annotation(kind="polyline", points=[[0, 0, 0], [1, 0, 0]], title="crack",
+                                                 author="ann"))
+    (mine,) = list_annotations(ws, "site", "v1")
+    (theirs,) = list_annotations(ws, "site", "v1")  # two browsers opened it at revision 1
+    assert mine.revision == theirs.revision == 1
+    theirs.note, theirs.author = "3 m long", "bob"
+    assert save_annotation(ws, "site", "v1", theirs).revision == 2
+    mine.note = "1 m long"
+    with pytest.raises(EditConflict, match=r"'crack' was changed by bob at .* \(revision 2\) after you opened it "
+                                           r"\(revision 1\); your edit was not saved"):
+        save_annotation(ws, "site", "v1", mine)
+    (stored,) = list_annotations(ws, "site", "v1")
+    assert stored.note == "3 m long" and stored.revision == 2  # bob's edit stands
+    with pytest.raises(EditConflict, match="your deletion was not saved"):
+        delete_annotation(ws, "site", "v1", mine.annotation_id, revision=1)
+    mine.revision = stored.revision  # shown theirs, this user saves over it knowingly
+    assert save_annotation(ws, "site", "v1", mine).revision == 3
+    delete_annotation(ws, "site", "v1", mine.annotation_id, revision=3)
+    with pytest.raises(EditConflict, match=r"'crack' was deleted at .* after you opened it \(revision 2\)"):
+        save_annotation(ws, "site", "v1", stored)  # an edit of a deleted annotation does not bring it back
+    assert list_annotations(ws, "site", "v1") == []
 
 
 @pytest.mark.parametrize(("change", "message"), [

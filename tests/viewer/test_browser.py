@@ -424,3 +424,39 @@ def test_a_site_without_a_map_shows_one_message_and_no_stale_map(ui_factory, vie
     wait_for(lambda: other.session.loaded is not None and other.session.loaded.view.site == "demo", 60, "demo again")
     other.settle(4)
     _assert_framed(other.canvas_pixels("18-after-the-site-switch"))
+
+
+def test_two_browsers_editing_one_annotation_the_later_is_told_and_shown_the_other(ui_factory, viewer_ws):
+    ann = save_annotation(viewer_ws, "demo", "v1", Annotation(kind="measurement", points=[[0, 0, 0], [1.5, 0, 0]],
+                                                                title="shelf gap", author="other"))
+    first, second = ui_factory(), ui_factory()
+    name = f"shelf gap · {ann.annotation_id[:6]}"
+    for u in (first, second):  # both open it for editing
+        wait_for(lambda u=u: any(a.annotation_id == ann.annotation_id for a in u.session.annotate.annotations), 10,
+                 "the annotation in both browsers")
+        u.page.get_by_role("tab", name="Annotate").click()
+        u.choose("Annotation", name)
+        wait_for(lambda u=u: u.session.annotate.pick.value == name, 5, "the annotation picked")
+        u.button("edit").click()
+        wait_for(lambda u=u: u.session.annotate.editing is not None, 5, "the edit")
+    first.fill("Note", "the gap is 1.5 m: enough for the robot")
+    wait_for(lambda: first.session.annotate.note.value.startswith("the gap is 1.5 m"), 5, "the first note")
+    first.page.keyboard.press("Escape")  # the Tab after the note opened the Status list
+    first.button("Save annotation").click()
+    wait_for(lambda: next(a.revision for a in list_annotations(viewer_ws, "demo", "v1")
+                          if a.annotation_id == ann.annotation_id) == 2, 10, "the first edit stored")
+    second.fill("Note", "too narrow")
+    wait_for(lambda: second.session.annotate.note.value == "too narrow", 5, "the second note")
+    second.page.keyboard.press("Escape")
+    second.button("Save annotation").click()
+    # The later writer is told, and shown the first one's version; the first edit stands.
+    wait_for(lambda: second.page.get_by_text("Your edit was not saved").count() >= 1, 10, "the conflict notice")
+    assert second.page.get_by_text("was changed by tester", exact=False).count() >= 1
+    wait_for(lambda: "enough for the robot" in second.session.annotate.list_md.content, 5, "their version shown")
+    second.page.screenshot(path=str(second.shots / "19-edit-conflict.png"))
+    (stored,) = [a for a in list_annotations(viewer_ws, "demo", "v1") if a.annotation_id == ann.annotation_id]
+    assert stored.note == "the gap is 1.5 m: enough for the robot" and stored.revision == 2
+    # Saving again, knowingly, applies the second edit over the first.
+    second.button("Save annotation").click()
+    wait_for(lambda: next(a.note for a in list_annotations(viewer_ws, "demo", "v1")
+                          if a.annotation_id == ann.annotation_id) == "too narrow", 10, "the second edit stored")
