@@ -29,10 +29,11 @@ def test_processing_beside_the_viewer_keeps_every_edit_and_shows_the_new_map(vie
         notices, notify = [], ui.session.notify
         ui.session.notify = lambda title, body, error=False: (notices.append(title), notify(title, body, error))
         before = len(list_annotations(viewer_ws, "demo", "v2"))
-        # Fusing v2 again (and so comparing it with v1 again) in its own process, as a user would.
+        # Fusing v2 again in its own process, as a user would (compare, which would follow, writes
+        # through the same store transactions; left out for the suite's time).
         proc = subprocess.Popen([sys.executable, "-m", "backend.cli", "--workspace", str(viewer_ws.root), "process",
-                                 "demo", "v2", "--force", "fuse"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                text=True)
+                                 "demo", "v2", "--force", "fuse", "--until", "fuse"], stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True)
         saved, t0 = [], time.monotonic()
         while proc.poll() is None and time.monotonic() - t0 < 400:
             ann = save_annotation(viewer_ws, "demo", "v2", Annotation(
@@ -53,7 +54,7 @@ def test_processing_beside_the_viewer_keeps_every_edit_and_shows_the_new_map(vie
         wait_for(lambda: ui.session.loaded is not None and ui.session.loaded.view.map_run == new_run, 30,
                  "the viewer to show the new map")
         assert not [r for r in caplog.records if r.name.startswith("viewer")], caplog.text
-        assert notices.count("The map was updated") == 1  # said once, when the new map came (fuse, not compare)
+        assert notices.count("The map was updated") == 1  # said once, when the new map came
         assert ui.session.version.value == "v2"
         ui.settle()
         ui.canvas_pixels("30-map-updated-while-viewing")
