@@ -25,6 +25,7 @@ import psutil
 from backend.ingest import INGEST, IngestConfig
 from backend.pipeline import process
 from backend.stage import StageContext, package_versions, run_stage
+from backend.workers import default_workers
 from backend.workspace import Workspace
 
 #: Seconds between memory samples.
@@ -89,9 +90,8 @@ def machine() -> dict:
 
 def threads() -> dict:
     """The parallelism the stages use on this machine."""
-    cores = len(os.sched_getaffinity(0))
-    workers = min(2, cores)  # backend.workers.process_map's default
-    return {"cores": cores, "sfm": "all cores (pycolmap), one when deterministic", "depth_workers": workers,
+    workers = default_workers()
+    return {"cores": len(os.sched_getaffinity(0)), "sfm": "all cores (pycolmap), one when deterministic", "depth_workers": workers,
             "perceive_workers": workers, "worker_threads": 1, "fuse": "open3d's own"}
 
 

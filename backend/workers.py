@@ -66,13 +66,18 @@ def _job(fn: Callable[[Any], Any], job: Any) -> Any:
     return fn(job)
 
 
+def default_workers() -> int:
+    """Worker processes when none are asked for: one per core, at most 2."""
+    return min(2, os.cpu_count() or 1)
+
+
 def process_map(fn: Callable[[Any], Any], jobs: list, workers: int = 0,
                 progress: Callable[[int, int], None] | None = None,
                 initializer: Callable[..., None] | None = None, initargs: tuple = ()) -> Iterator:
     """``fn(job)`` for each job, results in order, in ``workers`` processes (0: one per core,
     at most 2; 1: in this process). ``initializer(*initargs)`` runs once per worker;
     ``progress(done, total)`` is called after each job."""
-    workers = workers or min(2, os.cpu_count() or 1)
+    workers = workers or default_workers()
     if workers <= 1:
         if initializer is not None:
             initializer(*initargs)

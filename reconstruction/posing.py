@@ -155,8 +155,7 @@ def off_path(centres: np.ndarray, idx: np.ndarray, max_steps: float = 3.0) -> li
     n = len(centres)
     if n < 5:
         return [None] * n
-    steps = np.linalg.norm(np.diff(centres, axis=0), axis=1) / np.maximum(np.diff(idx), 1)
-    step = float(np.median(steps))
+    step = _median_step(centres, idx)
     if step <= 0:
         return [None] * n
     out: list[float | None] = []
@@ -193,6 +192,11 @@ def steep_segments(centres: np.ndarray, camera_height: float, max_grade: float =
     return _cut_off(len(centres), steep)
 
 
+def _median_step(centres: np.ndarray, idx: np.ndarray) -> float:
+    """The drive's median step between consecutive cameras (N, 3), per frame of ``idx`` between."""
+    return float(np.median(np.linalg.norm(np.diff(centres, axis=0), axis=1) / np.maximum(np.diff(idx), 1)))
+
+
 def detached_runs(centres: np.ndarray, idx: np.ndarray, max_steps: float = 3.0) -> list[str | None]:
     """Cameras cut off from the drive by a jump: a step between consecutive cameras longer than
     ``max_steps`` times the drive's median step per frame (times the frames between). Several
@@ -208,8 +212,7 @@ def detached_runs(centres: np.ndarray, idx: np.ndarray, max_steps: float = 3.0) 
     n = len(centres)
     if n < 5:
         return [None] * n
-    steps = np.linalg.norm(np.diff(centres, axis=0), axis=1) / np.maximum(np.diff(idx), 1)
-    step = float(np.median(steps))
+    step = _median_step(centres, idx)
 
     def jump(a: int, b: int) -> str | None:
         frames = max(abs(int(idx[b]) - int(idx[a])), 1)
