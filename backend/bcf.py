@@ -33,7 +33,7 @@ import numpy as np
 
 from backend.errors import MapreviewError
 from backend.review import CATEGORIES, STATUSES, Annotation, list_annotations, save_annotation
-from backend.workspace import Workspace
+from backend.workspace import Workspace, inside
 from reconstruction.elements import touched
 
 BCF_VERSIONS = ("2.1", "3.0")
@@ -440,6 +440,12 @@ def read_bcf(path: Path) -> tuple[str, list[tuple[Annotation, dict]]]:
                 raise MapreviewError(f"{path}: {folder}/markup.bcf has no Topic with a Guid")
             files = {n.split("/", 1)[1]: base64.b64encode(z.read(n)).decode() for n in names
                      if n.startswith(folder + "/") and not n.endswith("/") and n != f"{folder}/markup.bcf"}
+            for name in files:  # kept to be written again into exported archives: none may leave its folder
+                try:
+                    inside(Path(folder), name)
+                except MapreviewError:
+                    raise MapreviewError(f"{path}: {folder}/{name} leads out of its topic's folder; "
+                                         "not a BCF file to import") from None
             vps = list(root.iter("ViewPoint")) + list(root.iter("Viewpoints"))
             camera, points = None, []
             for vp in vps:  # the first camera and the first drawing of the topic's viewpoints

@@ -53,6 +53,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from backend.status import format_status, workspace_status
 
     ws = Workspace.resolve(args.workspace)
+    access = None if args.no_view else _access(args)  # a bad --users file is told before minutes of work
     result = run_demo(ws, _drive_config(args))
     status = workspace_status(ws)
     print(format_status({**status, "sites": [s for s in status["sites"] if s["name"] == result["site"]],
@@ -66,7 +67,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     if not args.no_view:
         from viewer.app import serve
 
-        serve(ws, host=args.host, port=args.port, site=result["site"])
+        serve(ws, host=args.host, port=args.port, site=result["site"], access=access)
     return 0
 
 
@@ -98,9 +99,16 @@ def cmd_bench(args: argparse.Namespace) -> int:
 def cmd_view(args: argparse.Namespace) -> int:
     from viewer.app import serve
 
+    access = _access(args)
     serve(Workspace.resolve(args.workspace), host=args.host, port=args.port, site=args.site, version=args.version,
-          point_budget=args.point_budget)
+          point_budget=args.point_budget, access=access)
     return 0
+
+
+def _access(args: argparse.Namespace):
+    from viewer.access import Access
+
+    return Access.from_options(args.host, token=args.token, users=args.users)
 
 
 def cmd_generate(args: argparse.Namespace) -> int:
@@ -404,6 +412,12 @@ def build_parser() -> argparse.ArgumentParser:
     def view_options(p: argparse.ArgumentParser) -> None:
         p.add_argument("--host", default="127.0.0.1", help="address to serve on (0.0.0.0: every interface)")
         p.add_argument("--port", type=int, default=8080, help="port to serve on (default 8080)")
+        p.add_argument("--token", help="the access token browsers need (?token=... in the address); on any address "
+                                       "but loopback one is generated and printed when neither this nor --users is given")
+        p.add_argument("--users", metavar="FILE",
+                       help="a TOML file of users, each name = \"TOKEN\" (or a [name] table with token and admin = "
+                            "true): each signs with their own name and changes only their own annotations, an admin "
+                            "any")
 
     p = sub.add_parser("bench", parents=[common],
                        help="time every stage, from scratch, on the demo drive (and on real sequences): seconds per "

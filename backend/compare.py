@@ -27,6 +27,7 @@ import numpy as np
 import pycolmap
 from scipy.spatial import cKDTree
 
+from backend.artifacts import checked
 from backend.depth import read_depth_png
 from backend.errors import MapreviewError
 from backend.plyio import PlyMap, read_ply
@@ -88,12 +89,15 @@ class Comparison:
             return {s: {k: z[f"{s}_{k}"] for k in ("xyz", "labels", "state", "distance_m")} for s in ("a", "b")}
 
 
-def _map_row(con: duckdb.DuckDBPyConnection, store, site: str, version: str) -> tuple[int, int, str]:
+def _map_row(con: duckdb.DuckDBPyConnection, store, workspace: Workspace, site: str,
+             version: str) -> tuple[int, int, Path]:
+    """site/version's id, its map's run and its mesh file (checked: :func:`backend.artifacts.checked`)."""
     vid = store.require_version(con, site, version)
     row = con.execute("SELECT run_id, mesh_path FROM maps WHERE version_id = ?", [vid]).fetchone()
     if row is None:
         raise MapreviewError(f"{site}/{version} has no fused map yet; run `mapreview process {site} {version}` first")
-    return vid, int(row[0]), row[1]
+    (mesh,) = checked(con, int(row[0]), workspace.version_dir(site, version), site, version, row[1])
+    return vid, int(row[0]), mesh
 
 
 def _views(workspace: Workspace, con: duckdb.DuckDBPyConnection, site: str, version: str, vid: int,
@@ -210,11 +214,10 @@ def load_analysis(workspace: Workspace, site: str, version_a: str, version_b: st
     as the compare stage makes it (for measuring change-object settings without re-running it)."""
     store = workspace.store()
     with store.reader() as con:
-        _, _, mesh_a = _map_row(con, store, site, version_a)
-        _, _, mesh_b = _map_row(con, store, site, version_b)
+        _, _, mesh_a = _map_row(con, store, workspace, site, version_a)
+        _, _, mesh_b = _map_row(con, store, workspace, site, version_b)
     views_a, views_b = load_views(workspace, site, version_a, version_b, a_from_b)
-    return _analysis(read_ply(workspace.version_dir(site, version_a) / mesh_a),
-                     read_ply(workspace.version_dir(site, version_b) / mesh_b), views_a, views_b, a_from_b, cfg)
+    return _analysis(read_ply(mesh_a), read_ply(mesh_b), views_a, views_b, a_from_b, cfg)
 
 
 def is_done(ctx: StageContext) -> bool:
@@ -240,11 +243,10 @@ def run(ctx: StageContext) -> dict:
     store, ws = ctx.store, ctx.workspace
     t0 = time.perf_counter()
     with store.reader() as con:
-        vid_a, _, mesh_a = _map_row(con, store, site, name_a)
-        vid_b, _, mesh_b = _map_row(con, store, site, name_b)
+        vid_a, _, mesh_a = _map_row(con, store, ws, site, name_a)
+        vid_b, _, mesh_b = _map_row(con, store, ws, site, name_b)
         unscaled = [v for v, vid in ((name_a, vid_a), (name_b, vid_b)) if not store.is_metric(con, vid)]
-    map_a = read_ply(ws.version_dir(site, name_a) / mesh_a)
-    map_b = read_ply(ws.version_dir(site, name_b) / mesh_b)
+    map_a, map_b = read_ply(mesh_a), read_ply(mesh_b)
     bar = ctx.progress(3, f"compare with {name_a}", unit="step")
     with ExitStack() as stack:
         stack.callback(bar.close)
@@ -308,7 +310,7 @@ def run(ctx: StageContext) -> dict:
                              None if o.from_max is None else o.from_max.tolist(), o.distance_m, o.volume_m3,
                              o.points, o.frames_a, o.frames_b, json.dumps(o.outline.tolist())])
 
-        ctx.commit(write, summary)
+        ctx.commit(write, summary, files=out)
     return summary
 
 
@@ -346,7 +348,7 @@ def compare_versions(workspace: Workspace, site: str, version_a: str, version_b:
         for v in (version_a, version_b):  # both exist, then both are fused
             store.require_version(con, site, v)
         for v in (version_a, version_b):
-            _map_row(con, store, site, v)
+            _map_row(con, store, workspace, site, v)
     cfg = replace(config or CompareConfig(), reference=version_a)
     return run_stage(StageContext(workspace, site, version_b, "compare", cfg, force=force), COMPARE)
 

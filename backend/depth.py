@@ -19,8 +19,10 @@ from __future__ import annotations
 import functools
 import hashlib
 import json
+import os
 import shutil
 import time
+import zipfile
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,6 +31,7 @@ import cv2
 import duckdb
 import numpy as np
 
+from backend.artifacts import read_cached, write_atomic
 from backend.errors import MapreviewError
 from backend.stage import Stage, StageContext, config_dict, is_current, run_folder
 from backend.workers import process_map
@@ -124,7 +127,7 @@ def _grey(path: str, size: tuple[int, int], lens: Lens | None = None) -> tuple[n
 def _sweep_frame(job: dict) -> dict:
     """Pass 1: the frame's raw stereo depth and score, kept in the cache."""
     out = Path(job["cache"]) / f"raw-{job['idx']}.npz"
-    if out.exists():
+    if _readable_npz(out):
         return {"idx": job["idx"]}
     t0 = time.perf_counter()
     size = tuple(job["size"])
@@ -144,8 +147,19 @@ def _sweep_frame(job: dict) -> dict:
         step = (1.0 / job["near"] - 1.0 / job["far"]) / max(cfg.planes - 1, 1)
         depth = refine_depth(depth, K, greys[0], scale_intrinsics(K, fine[0] / w, fine[1] / h), pose, greys[1:],
                              poses, step, cfg)
-    np.savez_compressed(out, depth=depth, score=score, seconds=time.perf_counter() - t0)
+    tmp = out.with_name(f"raw-{job['idx']}.tmp.npz")
+    np.savez_compressed(tmp, depth=depth, score=score, seconds=time.perf_counter() - t0)
+    os.replace(tmp, out)  # whole or not there: a killed run leaves no half-written entry
     return {"idx": job["idx"]}
+
+
+def _readable_npz(path: Path) -> bool:
+    """Whether a cached raw depth is there and whole (one left damaged is computed again)."""
+    try:
+        with np.load(path) as z:
+            return all(k in z.files for k in ("depth", "score", "seconds"))
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile):
+        return False
 
 
 def _resumable(work: Callable[[dict], dict]) -> Callable[[dict], dict]:
@@ -154,11 +168,12 @@ def _resumable(work: Callable[[dict], dict]) -> Callable[[dict], dict]:
     @functools.wraps(work)
     def run(job: dict) -> dict:
         done = Path(job["cache"]) / f"frame-{job['idx']}.json"
-        if done.exists():
-            return json.loads(done.read_text())
+        kept = read_cached(done)
+        if kept is not None:
+            return kept
         result = work(job)
         if "error" not in result:
-            done.write_text(json.dumps(result))
+            write_atomic(done, json.dumps(result))
         return result
 
     return run
@@ -345,7 +360,7 @@ def run(ctx: StageContext) -> dict:
                  size[0], size[1], np.asarray(base[i]["K"]).ravel().tolist(), r["valid"], r["median_m"])
                 for i, r in sorted(ok.items())])
 
-        ctx.commit(write, summary)
+        ctx.commit(write, summary, files=folder)
     return summary
 
 

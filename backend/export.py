@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from backend.artifacts import checked
 from backend.e57_export import CAMERA_AXES, PinholeImage, write_e57
 from backend.errors import MapreviewError
 from backend.ifc_export import DEFAULT_IFC_FACES, IfcIds, element_guid, write_ifc
@@ -117,6 +118,11 @@ def export_map(workspace: Workspace, site: str, version: str, fmt: str, out: Pat
         frames = con.execute("SELECT idx, image_path, cam_from_world, camera_model, camera_params, width, height "
                              "FROM frames WHERE version_id = ? AND registered ORDER BY idx", [vid]).fetchall()
     vdir = workspace.version_dir(site, version)
+
+    def map_file(rel: str) -> Path:
+        with store.reader() as con:
+            return checked(con, int(row[4]), vdir, site, version, rel)[0]
+
     alignment = Alignment.from_dict(json.loads(rec[0])) if rec else None
     metric = alignment is not None and alignment.metric
     if fmt == "ifc" and not metric:
@@ -126,7 +132,7 @@ def export_map(workspace: Workspace, site: str, version: str, fmt: str, out: Pat
     tell("reading the map", 0.0)
     mesh, full_faces = None, int(json.loads(row[3]).get("faces", 0))
     if fmt in ("glb", "ply", "ifc"):  # the point formats never read the (larger) mesh
-        mesh = read_ply(vdir / row[0])
+        mesh = read_ply(map_file(row[0]))
         full_faces = 0 if mesh.faces is None else len(mesh.faces)
         if max_faces is not None and full_faces > max_faces and fmt != "ifc":
             tell("simplifying the mesh", 0.2)
@@ -153,7 +159,7 @@ def export_map(workspace: Workspace, site: str, version: str, fmt: str, out: Pat
         frame_from_map = GLTF_FROM_MAP
         convention = f"glTF: Y up, {units}, right-handed; the map's (x, y, z) with Z up is (x, z, -y) here"
     elif fmt in ("las", "laz", "e57"):
-        cloud = read_ply(vdir / row[1])
+        cloud = read_ply(map_file(row[1]))
         cloud = cloud.subset(np.isin(cloud.labels, [int(k) for k in keep]))
         if max_points is not None and len(cloud.xyz) > max_points:
             cloud = cloud.subset(np.isin(np.arange(len(cloud.xyz)), decimate(cloud.xyz, max_points)))
@@ -180,7 +186,7 @@ def export_map(workspace: Workspace, site: str, version: str, fmt: str, out: Pat
         sub = mesh.subset(vertex_keep)
         comments = [f"mapreview map {site}/{version}", f"frame: Z up, {units}, floor at z = 0"]
         write_ply(out, sub.xyz, sub.rgb, sub.normals, sub.labels, sub.confidence, sub.faces, comments)
-        cloud = read_ply(vdir / row[1])
+        cloud = read_ply(map_file(row[1]))
         sub = cloud.subset(np.isin(cloud.labels, [int(k) for k in keep]))
         write_ply(targets[1], sub.xyz, sub.rgb, sub.normals, sub.labels, sub.confidence, None, comments)
         frame_from_map = np.eye(3)

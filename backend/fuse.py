@@ -179,7 +179,7 @@ def run(ctx: StageContext) -> dict:
                          len(fused.vertices), f"{folder}/mesh.ply", f"{folder}/points.ply", f"{folder}/seen.npz",
                          json.dumps(counts), json.dumps(summary)])
 
-        ctx.commit(write, summary)
+        ctx.commit(write, summary, files=out)
     return summary
 
 

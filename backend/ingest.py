@@ -164,7 +164,7 @@ def run(ctx: StageContext) -> dict:
 
         summary = {"frames": len(kept), "source_kind": kind, "content_fingerprint": fingerprint(source),
                    "skipped": [asdict(s) for s in skipped], "folder": folder, **extra}
-        ctx.commit(write, summary)
+        ctx.commit(write, summary, files=staging)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise

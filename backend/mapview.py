@@ -13,9 +13,10 @@ from pathlib import Path
 
 import numpy as np
 
+from backend.artifacts import checked
 from backend.errors import MapreviewError
 from backend.plyio import PlyMap, read_ply
-from backend.workspace import Workspace
+from backend.workspace import Workspace, inside
 from perception.obstacles import LinearBoundary
 from reconstruction.align import Alignment
 from reconstruction.sfm import camera_matrix
@@ -106,7 +107,7 @@ def _frame_infos(con, folder: Path, vid: int) -> list[FrameInfo]:
         by_frame.setdefault(idx, {})[module] = (verdict, artifact)
     infos = []
     for idx, image, w, h, registered, reason, pose, model, params in frames:
-        info = FrameInfo(idx, folder / image, w, h, bool(registered), reason)
+        info = FrameInfo(idx, inside(folder, image), w, h, bool(registered), reason)
         if registered and pose is not None:
             T = np.eye(4)
             T[:3] = np.asarray(pose, float).reshape(3, 4)
@@ -115,7 +116,7 @@ def _frame_infos(con, folder: Path, vid: int) -> list[FrameInfo]:
         d = by_frame.get(idx, {})
         info.verdicts = {m: d[m][0] for m in (*MODULES, "fused") if m in d}
         if d.get("fused", (None, None))[1]:
-            info.overlay = folder / d["fused"][1]
+            info.overlay = inside(folder, d["fused"][1])
         infos.append(info)
     return infos
 
@@ -137,10 +138,12 @@ def load_map_view(workspace: Workspace, site: str, version: str) -> MapView:
                              [vid]).fetchnumpy()
         perceive = store.last_run(con, site, version, "perceive")
         alignment = store.alignment(con, vid)
+        files = checked(con, int(row[3]), folder, site, version, row[0], row[1]) if row is not None else None
     mesh, ptr, seen = None, np.zeros(1, np.int64), np.zeros(0, np.int32)
-    if row is not None:
-        mesh = read_ply(folder / row[0])
-        with np.load(folder / row[1]) as z:
+    if files is not None:
+        mesh_file, seen_file = files
+        mesh = read_ply(mesh_file)
+        with np.load(seen_file) as z:
             ptr, seen = z["ptr"].astype(np.int64), z["frames"]
     obstacles = ((perceive or {}).get("config") or {}).get("perception", {}).get("obstacles", {})
     boundaries = {}

@@ -268,6 +268,19 @@ MIGRATIONS += (
         "ALTER TABLE annotations ADD COLUMN revision INTEGER DEFAULT 1",
         "UPDATE annotations SET revision = 1",
     )),
+    Migration(7, "annotations name who changed them last, apart from who wrote them", (
+        # NULL: not changed since it was written (or changed before schema 7), i.e. by its author.
+        "ALTER TABLE annotations ADD COLUMN updated_by VARCHAR",
+    )),
+    Migration(8, "the files each run made, with their sizes and checksums (backend.artifacts)", (
+        """CREATE TABLE artifacts (
+            run_id INTEGER NOT NULL,
+            path VARCHAR NOT NULL,            -- relative to the version folder
+            size BIGINT NOT NULL,             -- bytes
+            sha256 VARCHAR NOT NULL,          -- hex
+            PRIMARY KEY (run_id, path)
+        )""",
+    )),
 )
 
 LATEST = MIGRATIONS[-1].version

@@ -34,6 +34,7 @@ import cv2
 import duckdb
 import numpy as np
 
+from backend.artifacts import read_cached, write_atomic
 from backend.depth import read_depth_png
 from backend.errors import MapreviewError
 from backend.perception_pool import perceiver, perception_map
@@ -137,8 +138,9 @@ def _perceive_frame(job: dict) -> dict:
     """Perceive one frame, write its files, and return its detections (JSON types)."""
     path, out_dir, idx = Path(job["path"]), Path(job["out_dir"]), job["idx"]
     cached = out_dir / f"frame-{idx}.json"
-    if cached.exists():
-        return json.loads(cached.read_text())
+    kept = read_cached(cached)
+    if kept is not None:
+        return kept
     try:
         img = decode_image(path)
     except FrameSourceError as exc:
@@ -181,7 +183,8 @@ def _perceive_frame(job: dict) -> dict:
             overlay = cv2.cvtColor(draw_overlay(rgb, p), cv2.COLOR_RGB2BGR)
             cv2.imwrite(str(out_dir / f"frame-{idx}.overlay.jpg"), overlay, [cv2.IMWRITE_JPEG_QUALITY, 88])
             result = {"idx": idx, **detections(p)}
-    cached.write_text(json.dumps(result))
+    if "error" not in result:  # an error is not kept: a resumed run tries the frame again (as depth does)
+        write_atomic(cached, json.dumps(result))
     return result
 
 
@@ -293,7 +296,7 @@ def run(ctx: StageContext) -> dict:
                     values.append((vid, i, module, run_id, verdict, feature, json.dumps(extra), artifact))
             con.executemany("INSERT INTO detections VALUES (?, ?, ?, ?, ?, ?, ?, ?)", values)
 
-        ctx.commit(write, summary)
+        ctx.commit(write, summary, files=folder)
     return summary
 
 

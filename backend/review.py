@@ -108,6 +108,8 @@ class Annotation:
     #: The stored revision this copy was read at (1 when created, one more per save); 0: not read
     #: from the store (a new annotation, or a BCF topic imported again, which replaces it).
     revision: int = 0
+    #: Who saved or deleted it last when that was not its author (None: its author).
+    updated_by: str | None = None
 
     def check(self) -> None:
         """Raise MapreviewError naming what is wrong with this annotation."""
@@ -142,25 +144,39 @@ class EditConflict(MapreviewError):
     else changed or deleted it meanwhile (the message says who and when)."""
 
 
+class NotYours(MapreviewError):
+    """A change of somebody else's annotation by a user who may change only their own."""
+
+
 def _conflict(con, ann_id: str, read_at: int, action: str) -> EditConflict:
-    title, author, when, revision, deleted = con.execute(
-        "SELECT title, author, updated_at, revision, deleted_at FROM annotations WHERE annotation_id = ?",
-        [ann_id]).fetchone()
-    what = f"deleted at {deleted:%H:%M:%S} UTC" if deleted is not None else \
-        f"changed by {author} at {when:%H:%M:%S} UTC (revision {revision})"
+    title, by, when, revision, deleted = con.execute(
+        "SELECT title, coalesce(updated_by, author), updated_at, revision, deleted_at FROM annotations "
+        "WHERE annotation_id = ?", [ann_id]).fetchone()
+    what = f"deleted by {by} at {deleted:%H:%M:%S} UTC" if deleted is not None else \
+        f"changed by {by} at {when:%H:%M:%S} UTC (revision {revision})"
     return EditConflict(f"'{title}' was {what} after you opened it (revision {read_at}); your {action} was not saved")
 
 
+def _check_owner(title: str, author: str, editor: str | None, own_only: bool, action: str) -> None:
+    if own_only and editor != author:
+        raise NotYours(f"'{title}' was written by {author}: only {author} or an admin may {action} it")
+
+
 def save_annotation(workspace: Workspace, site: str, version: str, ann: Annotation, *,
-                    keep_times: bool = False) -> Annotation:
+                    keep_times: bool = False, editor: str | None = None, own_only: bool = False) -> Annotation:
     """Insert or update (by ``annotation_id``) an annotation; returns it with its times and its
     new revision set (``keep_times``: the annotation's own creation / modification times, as a
-    BCF import has them).
+    BCF import has them). ``editor``: who saves it (default: its author); kept as ``updated_by``
+    when that is somebody else. ``own_only``: the editor may change only an annotation they wrote
+    (a new one is theirs).
 
     Raises:
         EditConflict: ``ann`` was read at a revision (> 0) older than the store's (somebody
             else saved or deleted it since); nothing is written.
+        NotYours: ``own_only`` and the stored annotation is somebody else's.
     """
+    if own_only and not editor:
+        raise MapreviewError("an edit limited to one's own annotations needs the editor's name")
     ann.check()
     store = workspace.store()
     now = utcnow()
@@ -168,7 +184,7 @@ def save_annotation(workspace: Workspace, site: str, version: str, ann: Annotati
     updated = ann.updated_at if keep_times and ann.updated_at else (created if keep_times else now)
     with store.transaction() as con:
         vid = store.require_version(con, site, version)
-        old = con.execute("SELECT created_at, version_id, revision, deleted_at FROM annotations "
+        old = con.execute("SELECT created_at, version_id, revision, deleted_at, author, title FROM annotations "
                           "WHERE annotation_id = ?", [ann.annotation_id]).fetchone()
         if old is not None and old[1] != vid:
             other = con.execute("SELECT s.name, v.name FROM versions v JOIN sites s USING (site_id) "
@@ -176,38 +192,47 @@ def save_annotation(workspace: Workspace, site: str, version: str, ann: Annotati
             raise MapreviewError(f"annotation {ann.annotation_id} belongs to {other[0]}/{other[1]}, not {site}/{version}")
         if old is not None and ann.revision and (old[2] != ann.revision or old[3] is not None):
             raise _conflict(con, ann.annotation_id, ann.revision, "edit")
+        if old is None:
+            _check_owner(ann.title, ann.author.strip(), editor, own_only, "write")
+        else:
+            _check_owner(old[5], old[4], editor, own_only, "change")
+        by = editor.strip() if editor and editor.strip() != ann.author.strip() else None
         values = [ann.kind, json.dumps(ann.points), ann.title.strip(), ann.note, ann.status, ann.category,
                   ann.author.strip(), json.dumps(ann.camera) if ann.camera else None, ann.compare_version,
                   ann.change_id, json.dumps(ann.bcf) if ann.bcf else None]
         if old is None:
             con.execute("INSERT INTO annotations (annotation_id, version_id, kind, points, title, note, status, "
-                        "category, author, camera, compare_version, change_id, bcf, created_at, updated_at) "
-                        "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                        [ann.annotation_id, vid, *values, created, updated])
+                        "category, author, camera, compare_version, change_id, bcf, created_at, updated_at, "
+                        "updated_by) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                        [ann.annotation_id, vid, *values, created, updated, by])
             ann.created_at, ann.revision = created, 1
         else:
             con.execute("UPDATE annotations SET kind = ?, points = ?, title = ?, note = ?, status = ?, category = ?, "
                         "author = ?, camera = ?, compare_version = ?, change_id = ?, bcf = ?, updated_at = ?, "
-                        "deleted_at = NULL, revision = ? WHERE annotation_id = ?",
-                        [*values, updated, old[2] + 1, ann.annotation_id])
+                        "deleted_at = NULL, revision = ?, updated_by = ? WHERE annotation_id = ?",
+                        [*values, updated, old[2] + 1, by, ann.annotation_id])
             ann.created_at = created if keep_times else old[0]
             ann.revision = old[2] + 1
-    ann.updated_at = updated
+    ann.updated_at, ann.updated_by = updated, by
     return ann
 
 
 def delete_annotation(workspace: Workspace, site: str, version: str, annotation_id: str,
-                      revision: int = 0) -> None:
-    """Mark an annotation deleted (it stays in the store, out of every list).
+                      revision: int = 0, *, editor: str | None = None, own_only: bool = False) -> None:
+    """Mark an annotation deleted (it stays in the store, out of every list); ``editor`` and
+    ``own_only`` as for :func:`save_annotation`.
 
     Raises:
         EditConflict: ``revision`` (> 0: the one the deleter saw) is older than the store's.
+        NotYours: ``own_only`` and the annotation is somebody else's.
     """
+    if own_only and not editor:
+        raise MapreviewError("a deletion limited to one's own annotations needs the editor's name")
     store = workspace.store()
     now = utcnow()
     with store.transaction() as con:
         vid = store.require_version(con, site, version)
-        row = con.execute("SELECT title, revision FROM annotations WHERE annotation_id = ? AND version_id = ? "
+        row = con.execute("SELECT title, revision, author FROM annotations WHERE annotation_id = ? AND version_id = ? "
                           "AND deleted_at IS NULL", [annotation_id, vid]).fetchone()
         if row is None:
             gone = con.execute("SELECT 1 FROM annotations WHERE annotation_id = ? AND version_id = ?",
@@ -217,21 +242,24 @@ def delete_annotation(workspace: Workspace, site: str, version: str, annotation_
             raise MapreviewError(f"{site}/{version} has no annotation {annotation_id}")
         if revision and row[1] != revision:
             raise _conflict(con, annotation_id, revision, "deletion")
-        con.execute("UPDATE annotations SET deleted_at = ?, updated_at = ?, revision = revision + 1 "
-                    "WHERE annotation_id = ?", [now, now, annotation_id])
+        _check_owner(row[0], row[2], editor, own_only, "delete")
+        by = editor.strip() if editor and editor.strip() != row[2] else None
+        con.execute("UPDATE annotations SET deleted_at = ?, updated_at = ?, revision = revision + 1, updated_by = ? "
+                    "WHERE annotation_id = ?", [now, now, by, annotation_id])
 
 
 def list_annotations(workspace: Workspace, site: str, version: str, status: str | None = None) -> list[Annotation]:
     """The version's annotations (oldest first), optionally of one status."""
     with workspace.store().version_reader(site, version) as (con, vid):
         rows = con.execute("SELECT annotation_id, kind, points, title, note, status, category, author, camera, "
-                           "created_at, updated_at, compare_version, change_id, bcf, revision FROM annotations "
+                           "created_at, updated_at, compare_version, change_id, bcf, revision, updated_by FROM annotations "
                            "WHERE version_id = ? AND deleted_at IS NULL AND (? IS NULL OR status = ?) "
                            "ORDER BY created_at, annotation_id", [vid, status, status]).fetchall()
     return [Annotation(kind=k, points=json.loads(p), title=t, author=a, note=n or "", status=s, category=c,
                        camera=json.loads(cam) if cam else None, annotation_id=i, created_at=ca, updated_at=ua,
-                       compare_version=cv, change_id=ci, bcf=json.loads(b) if b else None, revision=r)
-            for i, k, p, t, n, s, c, a, cam, ca, ua, cv, ci, b, r in rows]
+                       compare_version=cv, change_id=ci, bcf=json.loads(b) if b else None, revision=r,
+                       updated_by=u)
+            for i, k, p, t, n, s, c, a, cam, ca, ua, cv, ci, b, r, u in rows]
 
 
 def annotations_revision(workspace: Workspace, site: str, version: str) -> tuple:

@@ -25,6 +25,7 @@ from typing import Any
 import duckdb
 from tqdm import tqdm
 
+from backend.artifacts import manifest, problems, record
 from backend.errors import MapreviewError
 from backend.progress import progress_bar
 from backend.store import Store, utcnow
@@ -80,16 +81,27 @@ class StageContext:
         self.notes.append(message)
         tqdm.write(f"note: {message}", file=sys.stderr)
 
-    def commit(self, write: Callable[[duckdb.DuckDBPyConnection, int], None], summary: dict) -> int:
-        """Record this run as done and call ``write(con, run_id)``, in one transaction.
+    def commit(self, write: Callable[[duckdb.DuckDBPyConnection, int], None], summary: dict,
+               files: Path | None = None) -> int:
+        """Record this run as done and call ``write(con, run_id)``, in one transaction, with the
+        checksums of the files under ``files`` (the run's folder inside the version's folder).
 
         Returns:
             The run id.
         """
+        made = manifest(self.version_dir, files) if files is not None else []
         with self.store.transaction() as con:
             run_id = self.record(con, "done", summary=summary)
             write(con, run_id)
+            record(con, run_id, made)
             return run_id
+
+    def damaged(self) -> list[str]:
+        """What is missing or damaged of the files the stage's last successful run made (empty:
+        nothing, or no run yet)."""
+        with self.store.reader() as con:
+            last = self.store.last_run(con, self.site, self.version, self.stage)
+            return [] if last is None else problems(con, last["run_id"], self.version_dir)
 
     def record(self, con: duckdb.DuckDBPyConnection, status: str, *, summary: dict | None = None,
                error: str | None = None) -> int:
@@ -146,7 +158,13 @@ def run_stage(ctx: StageContext, stage: Stage) -> dict | None:
         MapreviewError: the stage failed; the failure (with its error) is recorded first.
     """
     if not ctx.force and stage.is_done(ctx):
-        return None
+        damaged = ctx.damaged()
+        if not damaged:
+            return None
+        more = f" (and {len(damaged) - 1} more)" if len(damaged) > 1 else ""
+        ctx.note(f"{damaged[0]}{more}: stage {stage.name} runs again to build its files again")
+        ctx.force = True  # the same settings again, replacing what it stored
+    tqdm.write(f"{ctx.site}/{ctx.version} {stage.name}: running", file=sys.stderr)  # a log says where it was
     try:
         return stage.run(ctx)
     except (Exception, KeyboardInterrupt) as exc:

@@ -13,6 +13,7 @@ The workspace is ``--workspace PATH``, else ``$MAPREVIEW_WORKSPACE``, else
 from __future__ import annotations
 
 import os
+import posixpath
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,6 +33,20 @@ def check_name(kind: str, name: str) -> str:
             f"invalid {kind} name {name!r}: use letters, digits, '.', '_' or '-' (starting with a letter or "
             f"digit, at most 64 characters)")
     return name
+
+
+def inside(folder: Path, relative: str) -> Path:
+    """``folder / relative`` when it stays inside ``folder`` (judged by the path's own text:
+    no ``..`` out of it, not absolute; symbolic links inside are the workspace's own).
+
+    Raises:
+        MapreviewError: it leads out of ``folder`` (a stored or sent path such as ``../../x``).
+    """
+    rel = str(relative).replace("\\", "/")
+    norm = posixpath.normpath(rel)
+    if rel.startswith("/") or norm == ".." or norm.startswith("../"):
+        raise MapreviewError(f"{relative!r} leads out of {folder}; refused")
+    return folder / norm
 
 
 @dataclass(frozen=True)

@@ -22,6 +22,7 @@ from backend.review import (
     path_length,
     save_annotation,
 )
+from viewer.markup import md_text
 
 if TYPE_CHECKING:
     from viewer.session import Session
@@ -159,13 +160,14 @@ class AnnotatePanel:
         title = self.title.value.strip()
         if kind == "measurement" and not title and len(p) == 2:
             title = f"distance {np.linalg.norm(p[1] - p[0]):.2f} m"
-        ann = self.editing or Annotation(kind=kind, points=[], title="", author="", camera=s.camera_state())
-        ann.kind, ann.points, ann.title, ann.author = kind, np.round(p, 4).tolist(), title, s.author.value
+        ann = self.editing or Annotation(kind=kind, points=[], title="", author=s.author_name, camera=s.camera_state())
+        ann.kind, ann.points, ann.title = kind, np.round(p, 4).tolist(), title  # an edit keeps its author
         ann.note, ann.status, ann.category = self.note.value, self.status.value, self.category.value
         if self.link is not None and self.link[:2] == (lm.view.site, lm.view.version):
             ann.compare_version, ann.change_id = self.link[2], self.link[3]
         try:
-            save_annotation(s.viewer.workspace, lm.view.site, lm.view.version, ann)
+            save_annotation(s.viewer.workspace, lm.view.site, lm.view.version, ann, editor=s.author_name,
+                            own_only=not s.user.may_change_anything)
         except EditConflict as exc:
             self._show_conflict(ann.annotation_id, "Your edit was not saved", str(exc))
             return None
@@ -237,9 +239,14 @@ class AnnotatePanel:
         if a is None:
             self.list_md.content = f"{len(self.annotations)} annotation(s)."
             return
-        self.list_md.content = (f"{len(self.annotations)} annotation(s).  \n**{a.title}** — {a.kind}, {a.status}, "
-                                f"{a.category or 'no category'}, {a.length_m:.2f} m, by {a.author}, "
-                                f"{a.updated_at:%Y-%m-%d %H:%M} UTC  \n{a.note}")
+        self.list_md.content = (f"{len(self.annotations)} annotation(s).  \n**{md_text(a.title)}** — {a.kind}, "
+                                f"{a.status}, {md_text(a.category or 'no category')}, {a.length_m:.2f} m, by "
+                                f"{md_text(a.author)}{self._changed_by(a)}, {a.updated_at:%Y-%m-%d %H:%M} UTC  \n"
+                                f"{md_text(a.note)}")
+
+    @staticmethod
+    def _changed_by(a: Annotation) -> str:
+        return f" (changed by {md_text(a.updated_by)})" if a.updated_by else ""
 
     def _act(self, action: str) -> None:
         s, a = self.session, self.selected()
@@ -259,7 +266,7 @@ class AnnotatePanel:
         elif action == "delete":
             try:
                 delete_annotation(s.viewer.workspace, s.loaded.view.site, s.loaded.view.version, a.annotation_id,
-                                  a.revision)
+                                  a.revision, editor=s.author_name, own_only=not s.user.may_change_anything)
             except EditConflict as exc:
                 self._show_conflict(a.annotation_id, "Not deleted", str(exc))
                 return

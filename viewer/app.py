@@ -34,6 +34,7 @@ from backend.review import (
 from backend.workspace import Workspace
 from perception.labels import Label
 from reconstruction.fusion import MAP_LABELS
+from viewer.access import Access, AuthProxy
 from viewer.layers import label_mask, vertex_colors
 from viewer.minimap import Plan, floor_plan
 from viewer.session import Session
@@ -162,12 +163,16 @@ class LoadedMap:
 
 class Viewer:
     """The viewer server on ``host:port``, opening ``site``/``version`` first; browsers get at most
-    ``point_budget`` points of a cloud and ``mesh_budget`` vertices of a mesh."""
+    ``point_budget`` points of a cloud and ``mesh_budget`` vertices of a mesh. With an ``access``
+    that requires tokens, viser listens on loopback and :class:`~viewer.access.AuthProxy` serves
+    ``host:port`` (:mod:`viewer.access`)."""
 
     def __init__(self, workspace: Workspace, *, host: str = "127.0.0.1", port: int = 8080, site: str | None = None,
                  version: str | None = None, point_budget: int = 1_000_000, mesh_budget: int = 150_000,
-                 author: str | None = None, poll_s: float = 1.0, cut_height: float = 2.2):
+                 author: str | None = None, poll_s: float = 1.0, cut_height: float = 2.2,
+                 access: Access | None = None):
         self.workspace = workspace
+        self.access = access or Access()
         versions = self.versions()
         if not versions:
             raise MapreviewError(f"{workspace.root}: no site with frames to show; run `mapreview demo`, or "
@@ -183,7 +188,9 @@ class Viewer:
         self.mesh_budget = mesh_budget
         #: The default cut height (m): above it the ceiling hides the map seen from above.
         self.cut_height = cut_height
-        self.default_author = author or _user()
+        #: The name a browser's name field starts with when its token does not name it (the
+        #: server's user on an open loopback viewer; nobody behind a token).
+        self.default_author = author or ("" if self.access.required else _user())
         self.poll_s = poll_s
         self._maps: dict[tuple[str, str], LoadedMap] = {}
         self._lock = threading.Lock()
@@ -200,7 +207,12 @@ class Viewer:
             first.mesh_glb(frozenset(MAP_LABELS), self.cut_height, "label")
         for f in first.view.frames:
             first.thumbnail(f.idx)
-        self.server = viser.ViserServer(host=host, port=port, label="mapreview", verbose=False)
+        if self.access.required:  # browsers reach viser only through the proxy (0: any free loopback port)
+            self.server = viser.ViserServer(host="127.0.0.1", port=0, label="mapreview", verbose=False)
+            self.proxy: AuthProxy | None = AuthProxy(self.access, host, port, self.server.get_port())
+        else:
+            self.server = viser.ViserServer(host=host, port=port, label="mapreview", verbose=False)
+            self.proxy = None
         self.server.gui.configure_theme(control_width="large", dark_mode=False)
         self.server.on_client_connect(self._connect)
         self.server.on_client_disconnect(lambda c: self.sessions.pop(c.client_id, None))
@@ -210,11 +222,18 @@ class Viewer:
 
     @property
     def url(self) -> str:
-        host = self.server.get_host()
-        return f"http://{'localhost' if host in ('0.0.0.0', '127.0.0.1') else host}:{self.server.get_port()}"
+        """The address browsers open (a shared token included: it is what opens the viewer)."""
+        host, port = (self.proxy.host, self.proxy.port) if self.proxy else (self.server.get_host(), self.server.get_port())
+        url = f"http://{'localhost' if host in ('0.0.0.0', '127.0.0.1', '::') else host}:{port}"
+        token = self.access.shared_token
+        return f"{url}/?token={token}" if token else url
 
     def _connect(self, client: viser.ClientHandle) -> None:
-        self.sessions[client.client_id] = Session(self, client)
+        user = self.access.user_of(self.server, client)
+        if user is None:  # reached viser's loopback port without the proxy: nothing for it
+            log.warning("client %s did not come through the access proxy: no session", client.client_id)
+            return
+        self.sessions[client.client_id] = Session(self, client, user)
 
     def versions(self) -> dict[str, list[str]]:
         return list_versions(self.workspace)
@@ -277,15 +296,24 @@ class Viewer:
 
     def stop(self) -> None:
         self._stop.set()
+        if self.proxy is not None:
+            self.proxy.stop()
         self.server.stop()
 
 
 def serve(workspace: Workspace, *, host: str = "127.0.0.1", port: int = 8080, site: str | None = None,
-          version: str | None = None, point_budget: int = 1_000_000) -> None:
+          version: str | None = None, point_budget: int = 1_000_000, access: Access | None = None) -> None:
     """Serve the viewer until interrupted (Ctrl-C)."""
-    viewer = Viewer(workspace, host=host, port=port, site=site, version=version, point_budget=point_budget)
+    viewer = Viewer(workspace, host=host, port=port, site=site, version=version, point_budget=point_budget,
+                    access=access)
     print(f"mapreview viewer: {viewer.url}  (site {viewer.initial[0]}, version {viewer.initial[1]}; Ctrl-C stops)",
           flush=True)
+    if viewer.access.required and viewer.access.shared_token is None:
+        names = ", ".join(sorted(u.name for u in viewer.access.tokens.values()))
+        print(f"users: {names}; each opens {viewer.url}/?token=THEIR_TOKEN", flush=True)
+    elif viewer.access.required:
+        print("Anyone with this address (its token) may open the viewer and sign with any name; "
+              "--users FILE gives each user a token of their own.", flush=True)
     try:
         while True:
             time.sleep(1.0)

@@ -32,6 +32,7 @@ from backend.lod import decimate
 from backend.mapview import FrameInfo, load_frames
 from backend.workspace import Workspace
 from reconstruction.changes import SAME, UNOBSERVED, ChangeConfig, ChangeObject
+from viewer.markup import md_text
 
 if TYPE_CHECKING:
     from viewer.app import Viewer
@@ -289,7 +290,7 @@ class ComparePanel:
         c = opened.comparison
         if c.status != "registered":
             self.close()
-            self.summary.content = f"**{b} was not registered to {a}**: {c.reason}"
+            self.summary.content = f"**{b} was not registered to {a}**: {md_text(c.reason)}"
             return opened
         with self._lock:
             self.current, self.change = opened, None

@@ -19,6 +19,7 @@ from backend.review import FITTING, add_review
 from perception.labels import LABEL_COLORS, Label
 from perception.obstacles import LinearBoundary
 from perception.overlay import OVERLAY_LEGEND
+from viewer.markup import md_text
 from viewer.picking import project
 
 if TYPE_CHECKING:
@@ -186,12 +187,12 @@ class Inspector:
 
     def _details(self, frame: FrameInfo, modules: dict[str, dict]) -> str:
         b = self.session.loaded.view.boundaries
-        state = "registered" if frame.registered else f"**not registered**: {frame.unregistered_reason or '?'}"
-        lines = [f"**Frame {frame.idx}** · {frame.image.name} · {state}", ""]
+        state = "registered" if frame.registered else f"**not registered**: {md_text(frame.unregistered_reason or '?')}"
+        lines = [f"**Frame {frame.idx}** · {md_text(frame.image.name)} · {state}", ""]
         if not modules:
             return "\n".join(lines + ["Not perceived yet (`mapreview process`)."])
         if "error" in modules.get("fused", {}).get("values", {}):
-            return "\n".join(lines + [f"Perception failed: {modules['fused']['values']['error']}"])
+            return "\n".join(lines + [f"Perception failed: {md_text(modules['fused']['values']['error'])}"])
         lines += ["| module | feature | boundary | verdict |", "|---|---|---|---|"]
         for m in MODULES:
             r = modules.get(m, {})
@@ -220,7 +221,7 @@ class Inspector:
 
     def _show_review(self, review: dict | None) -> None:
         self.review_md.content = ("No review yet." if review is None else
-                                  f"Reviewed **{VERDICT_NAMES[review['verdict']]}** by {review['author']} "
+                                  f"Reviewed **{VERDICT_NAMES[review['verdict']]}** by {md_text(review['author'])} "
                                   f"at {review['created_at']:%Y-%m-%d %H:%M} UTC")
 
     def review(self, verdict: str) -> None:
@@ -230,7 +231,7 @@ class Inspector:
             return
         try:
             add_review(s.viewer.workspace, s.loaded.view.site, s.loaded.view.version, self.current.idx, verdict,
-                       s.author.value)
+                       s.author_name)
         except MapreviewError as exc:
             s.notify("Review not stored", str(exc), error=True)
             return

@@ -23,6 +23,7 @@ from backend.errors import MapreviewError
 from backend.export import export_map
 from perception.labels import Label
 from reconstruction.fusion import MAP_LABELS
+from viewer.access import User
 from viewer.annotate import AnnotatePanel
 from viewer.compare import ComparePanel
 from viewer.framing import frame_box
@@ -34,6 +35,7 @@ from viewer.layers import (
     nice_length,
     vertex_colors,
 )
+from viewer.markup import md_text
 from viewer.minimap import draw_views
 from viewer.picking import MeshPicker
 
@@ -61,8 +63,10 @@ FRAME_FILL = 0.9
 class Session:
     """The state and panels of one connected browser."""
 
-    def __init__(self, viewer: Viewer, client: viser.ClientHandle):
+    def __init__(self, viewer: Viewer, client: viser.ClientHandle, user: User | None = None):
         self.viewer, self.client = viewer, client
+        #: Who the browser is (its token's user; unnamed without one, the name then typed).
+        self.user = user or User(None)
         self.loaded: LoadedMap | None = None
         self._layers: dict[str, list] = {name: [] for name in LAYERS}
         self._frustums: dict[int, object] = {}
@@ -91,7 +95,11 @@ class Session:
         client.scene.configure_default_lights(enabled=True, cast_shadow=False)
         client.scene.configure_environment_map(hdri=None)
         client.scene.add_light_hemisphere("/light", sky_color=(255, 255, 255), ground_color=(150, 150, 150), intensity=1.0)
-        self.author = gui.add_text("Your name", initial_value=viewer.default_author)
+        # A named user signs as themself; otherwise the name is typed (pre-filled on loopback only,
+        # with the server's user: behind a shared token nobody should sign as the server's owner).
+        self.author = gui.add_text("Your name", initial_value=self.user.name or viewer.default_author,
+                                   disabled=self.user.name is not None,
+                                   hint="Reviews and annotations carry this name")
         tabs = gui.add_tab_group()
         with tabs.add_tab("Map", viser.Icon.MAP):
             versions = viewer.versions()
@@ -159,6 +167,12 @@ class Session:
         client.scene.on_click()(self._on_scene_click)
         client.camera.on_update(lambda _: (self._camera_reported(), self.minimap_soon()))
         self.open_version()
+
+    @property
+    def author_name(self) -> str:
+        """Who this browser's reviews and annotations are by: its user's name, or the typed one
+        (a named user's field is only shown disabled: the name is the server's, not the field's)."""
+        return self.user.name if self.user.name is not None else self.author.value.strip()
 
     # -- versions -------------------------------------------------------------------------------
     def _site_changed(self) -> None:
@@ -235,7 +249,7 @@ class Session:
             self._scale = []
         self.annotate.drop_drawn()
         self.inspector.clear()
-        self.info.content = f"**Nothing to show:** {why}"
+        self.info.content = f"**Nothing to show:** {md_text(why)}"
         self.minimap.image = np.full((120, 200, 3), 250, np.uint8)
 
     @property
@@ -433,7 +447,7 @@ class Session:
             if self.annotate.drawing:
                 self.notify("No point placed: the click missed the map", why[0].upper() + why[1:] + ".")
             else:
-                self.selection_md.content = f"The click missed the map: {why}."
+                self.selection_md.content = f"The click missed the map: {md_text(why)}."
             return
         if self.annotate.drawing:
             self.annotate.add_point(hit.point)

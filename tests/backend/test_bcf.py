@@ -147,6 +147,15 @@ def test_bad_bcf_is_refused_and_nothing_is_stored(tmp_path):
         z.writestr("0a1b2c3d-0000-4000-8000-000000000001/markup.bcf", "<Markup><Topic")
     with pytest.raises(MapreviewError, match="markup.bcf is not XML"):
         import_bcf(ws, "site", "v1", broken)
+    # A topic file named to leave its folder (it would be written out again on export: a "zip slip").
+    slip = tmp_path / "slip.bcf"
+    guid = "0a1b2c3d-0000-4000-8000-000000000002"
+    with zipfile.ZipFile(slip, "w") as z:
+        z.writestr("bcf.version", "<Version VersionId='2.1'/>")
+        z.writestr(f"{guid}/markup.bcf", f"<Markup><Topic Guid='{guid}'><Title>t</Title></Topic></Markup>")
+        z.writestr(f"{guid}/../../outside.png", b"png")
+    with pytest.raises(MapreviewError, match=f"slip.bcf: {guid}/../../outside.png leads out of its topic's folder"):
+        import_bcf(ws, "site", "v1", slip)
     assert len(list_annotations(ws, "site", "v1")) == 1
     with pytest.raises(MapreviewError, match="exists"):
         export_bcf(ws, "site", "v1", bad)

@@ -6,11 +6,13 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
 import cv2
 import numpy as np
+import pytest
 
 from backend.cli import main
 from backend.workspace import Workspace
@@ -140,3 +142,125 @@ def test_sigterm_during_sfm_ends_quietly_and_the_stage_runs_again(tmp_path, smal
     assert main(["--workspace", str(ws), "process", "s", "v1", "--until", "pose"]) == 0
     with Workspace(ws).store().reader() as con:
         assert con.execute("SELECT count(*) FROM frames WHERE registered").fetchone() == (48,)
+
+
+STAGES = ("ingest", "pose", "depth", "perceive", "fuse")
+
+
+def _outcome(ws: Path) -> dict:
+    """What a processed version holds: frames posed, verdicts, label counts, mesh size."""
+    store = Workspace(ws).store()
+    with store.reader() as con:
+        return {
+            "frames": con.execute("SELECT idx, source_name, registered FROM frames ORDER BY idx").fetchall(),
+            "poses": np.array(con.execute("SELECT cam_from_world FROM frames WHERE registered ORDER BY idx")
+                              .fetchall(), float).reshape(-1, 12),
+            "verdicts": con.execute("SELECT frame_idx, module, verdict FROM detections ORDER BY ALL").fetchall(),
+            "map": con.execute("SELECT vertices, faces, labels FROM maps").fetchone(),
+            "damaged": [p for stage in STAGES for p in _damaged(ws, stage)],
+        }
+
+
+def _damaged(ws: Path, stage: str) -> list[str]:
+    from backend.stage import StageContext
+
+    return StageContext(Workspace(ws), "s", "v1", stage, None).damaged()
+
+
+def _done_stages(ws: Path) -> list[str]:
+    with Workspace(ws).store().reader() as con:
+        return [r[0] for r in con.execute("SELECT stage FROM runs WHERE status = 'done' ORDER BY run_id").fetchall()]
+
+
+def _stderr_lines(proc: subprocess.Popen) -> list[str]:
+    """The lines the process writes to stderr, as it writes them (read by a thread)."""
+    lines: list[str] = []
+
+    def read() -> None:
+        for line in proc.stderr:
+            lines.append(line)
+
+    threading.Thread(target=read, daemon=True).start()
+    return lines
+
+
+def _short_drive(small_drive: Path, folder: Path, n: int) -> Path:
+    """The first ``n`` frames of the small demo drive (links) with its intrinsics."""
+    folder.mkdir()
+    for name in sorted(p.name for p in (small_drive / "v1").glob("frame-*.color.png"))[:n]:
+        (folder / name).symlink_to(small_drive / "v1" / name)
+    (folder / "camera-intrinsics.txt").symlink_to(small_drive / "v1" / "camera-intrinsics.txt")
+    return folder
+
+
+@pytest.mark.slow
+def test_process_killed_at_random_points_of_every_stage_resumes_to_the_same_map(tmp_path, small_drive, capsys):
+    """SIGKILL once inside each stage, at a seeded random moment of its duration in an
+    uninterrupted run, each time resuming as a user would: the final store matches that run.
+    Then a damaged and a missing file of the result: reported, and built again."""
+    from backend.errors import MapreviewError
+    from backend.export import export_map
+    from backend.mapview import load_map_view
+
+    drive = _short_drive(small_drive, tmp_path / "drive", 20)
+    ingest = ["ingest", "s", "v1", str(drive), "--fps", "0"]
+    reference = tmp_path / "reference"
+    assert main(["--workspace", str(reference), *ingest]) == 0
+    assert main(["--workspace", str(reference), "process", "s", "v1"]) == 0
+    with Workspace(reference).store().reader() as con:
+        spans = dict(con.execute("SELECT stage, epoch(ended_at - started_at) FROM runs WHERE status = 'done'")
+                     .fetchall())
+    want = _outcome(reference)
+
+    ws, rng, kills = tmp_path / "ws", np.random.default_rng(25), []
+    for stage in STAGES:
+        if stage != "ingest" and "ingest" not in _done_stages(ws):
+            assert main(["--workspace", str(ws), *ingest]) == 0  # the killed ingest, run again
+        command = ingest if stage == "ingest" else ["process", "s", "v1"]
+        proc = subprocess.Popen([sys.executable, "-m", "backend.cli", "--workspace", str(ws), *command],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                                cwd=Path(__file__).parents[2])
+        lines = _stderr_lines(proc)
+        try:
+            deadline = time.monotonic() + 120
+            while not any(f"s/v1 {stage}: running" in line for line in lines):
+                assert proc.poll() is None and time.monotonic() < deadline, f"{stage} never ran: {''.join(lines)}"
+                time.sleep(0.01)
+            wait = float(rng.uniform(0.05, 0.6)) * spans[stage]
+            time.sleep(wait)
+            assert proc.poll() is None, f"{stage} ended before {wait:.2f} s of its {spans[stage]:.2f} s"
+            os.kill(proc.pid, signal.SIGKILL)
+            kills.append(stage)
+        finally:
+            proc.wait(timeout=60)
+        assert stage not in _done_stages(ws)  # a killed run leaves no record of itself
+    assert kills == list(STAGES)
+    assert main(["--workspace", str(ws), "process", "s", "v1"]) == 0
+    got = _outcome(ws)
+    assert got["frames"] == want["frames"] and len(got["frames"]) == 20
+    assert got["verdicts"] == want["verdicts"] and len(got["verdicts"]) > 20
+    assert np.abs(got["poses"] - want["poses"]).max() < 1e-6
+    assert got["map"] == want["map"] and got["damaged"] == []
+
+    # A damaged file is reported by the readers, never used; a missing one is built again by process.
+    vdir = Workspace(ws).version_dir("s", "v1")
+    (mesh,) = vdir.glob("map-*/mesh.ply")
+    with open(mesh, "r+b") as f:  # one flipped byte in the middle of the mesh
+        f.seek(mesh.stat().st_size // 2)
+        byte = f.read(1)
+        f.seek(-1, 1)
+        f.write(bytes([byte[0] ^ 0xFF]))
+    for read in (lambda: load_map_view(Workspace(ws), "s", "v1"),
+                 lambda: export_map(Workspace(ws), "s", "v1", "glb", tmp_path / "m.glb")):
+        with pytest.raises(MapreviewError, match=r"mesh.ply: damaged \(its checksum differs.*`mapreview process s "
+                                                 r"v1` builds it again"):
+            read()
+    next(vdir.glob("perception/frames-*/frame-5.labels.png")).unlink()
+    capsys.readouterr()
+    assert main(["--workspace", str(ws), "process", "s", "v1"]) == 0
+    err = capsys.readouterr().err
+    assert "frame-5.labels.png: missing: stage perceive runs again" in err
+    assert "s/v1 depth: running" not in err and "s/v1 fuse: running" in err  # fuse: its labels are newer
+    assert load_map_view(Workspace(ws), "s", "v1").mesh is not None
+    assert next(vdir.glob("perception/frames-*/frame-5.labels.png")).exists()
+    assert _outcome(ws)["damaged"] == [] and _outcome(ws)["map"] == want["map"]

@@ -9,6 +9,7 @@ from backend.errors import MapreviewError
 from backend.review import (
     Annotation,
     EditConflict,
+    NotYours,
     add_review,
     annotations_revision,
     delete_annotation,
@@ -109,8 +110,34 @@ def test_an_edit_of_an_annotation_someone_changed_meanwhile_is_refused_not_lost(
     mine.revision = stored.revision  # shown theirs, this user saves over it knowingly
     assert save_annotation(ws, "site", "v1", mine).revision == 3
     delete_annotation(ws, "site", "v1", mine.annotation_id, revision=3)
-    with pytest.raises(EditConflict, match=r"'crack' was deleted at .* after you opened it \(revision 2\)"):
+    with pytest.raises(EditConflict, match=r"'crack' was deleted by ann at .* after you opened it \(revision 2\)"):
         save_annotation(ws, "site", "v1", stored)  # an edit of a deleted annotation does not bring it back
+    assert list_annotations(ws, "site", "v1") == []
+
+
+def test_a_user_limited_to_their_own_annotations_cannot_change_or_delete_anothers(ws):
+    ann = save_annotation(ws, "site", "v1", Annotation(kind="note", points=[], title="leak", author="alice"),
+                          editor="alice", own_only=True)
+    (bobs,) = list_annotations(ws, "site", "v1")
+    bobs.note = "not a leak"
+    with pytest.raises(NotYours, match="'leak' was written by alice: only alice or an admin may change it"):
+        save_annotation(ws, "site", "v1", bobs, editor="bob", own_only=True)
+    with pytest.raises(NotYours, match="only alice or an admin may delete it"):
+        delete_annotation(ws, "site", "v1", ann.annotation_id, revision=1, editor="bob", own_only=True)
+    (stored,) = list_annotations(ws, "site", "v1")
+    assert (stored.note, stored.revision, stored.updated_by) == ("", 1, None)  # nothing written
+    # Nor may bob write an annotation in alice's name.
+    with pytest.raises(NotYours, match="only alice or an admin may write it"):
+        save_annotation(ws, "site", "v1", Annotation(kind="note", points=[], title="x", author="alice"),
+                        editor="bob", own_only=True)
+    # An admin (not limited) may: the author stays alice, the change is carol's.
+    stored.note = "checked: condensation"
+    assert save_annotation(ws, "site", "v1", stored, editor="carol").updated_by == "carol"
+    (after,) = list_annotations(ws, "site", "v1")
+    assert (after.author, after.updated_by, after.note, after.revision) == ("alice", "carol", "checked: condensation", 2)
+    with pytest.raises(EditConflict, match=r"'leak' was changed by carol at .* \(revision 2\)"):
+        delete_annotation(ws, "site", "v1", ann.annotation_id, revision=1, editor="alice", own_only=True)
+    delete_annotation(ws, "site", "v1", ann.annotation_id, revision=2, editor="alice", own_only=True)
     assert list_annotations(ws, "site", "v1") == []
 
 

@@ -14,7 +14,7 @@ from backend.migrations import LATEST, MIGRATIONS, Migration
 from backend.store import Store, utcnow
 
 TABLES = {"schema_migrations", "sites", "versions", "frames", "runs", "detections", "annotations", "reviews",
-          "reconstructions", "sparse_points", "point_tracks", "depth_maps", "maps", "comparisons", "change_objects"}
+          "reconstructions", "sparse_points", "point_tracks", "depth_maps", "maps", "comparisons", "change_objects", "artifacts"}
 
 
 def _tables(path) -> set[str]:
@@ -135,3 +135,13 @@ def test_waits_for_another_process_then_names_it(tmp_path):
             con.execute("SELECT 1")
     finally:
         holder.wait(timeout=10)
+
+
+def test_paths_read_from_the_store_stay_inside_their_folder(tmp_path):
+    from backend.workspace import inside
+
+    assert inside(tmp_path, "frames/frame-3.png") == tmp_path / "frames" / "frame-3.png"
+    assert inside(tmp_path, "perceive/../frames/a.png") == tmp_path / "frames" / "a.png"
+    for bad in ("../other/maps.duckdb", "/etc/passwd", "frames/../../x", "..\\x"):
+        with pytest.raises(MapreviewError, match="leads out of"):
+            inside(tmp_path, bad)

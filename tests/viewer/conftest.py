@@ -84,10 +84,10 @@ def browser():
 class Ui:
     """One browser page on the viewer, and the server-side session it got."""
 
-    def __init__(self, page, viewer, shots: Path):
+    def __init__(self, page, viewer, shots: Path, url: str | None = None):
         self.page, self.viewer, self.shots = page, viewer, shots
         before = set(viewer.sessions)
-        page.goto(viewer.url)
+        page.goto(url or viewer.url)
         self.session = wait_for(lambda: next((viewer.sessions[k] for k in viewer.sessions if k not in before
                                               and viewer.sessions[k].loaded), None), 60, "the browser's session")
         page.wait_for_selector("text=Cut above (m)", timeout=60_000)
