@@ -135,6 +135,7 @@ class Annotation:
 
 def path_length(points: np.ndarray, closed: bool = False) -> float:
     """Length (metres) of the line through (N, 3) points, back to the first when ``closed``."""
+    points = np.asarray(points, float).reshape(-1, 3)  # a note may have none
     p = np.vstack([points, points[:1]]) if closed else points
     return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
 

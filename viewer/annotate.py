@@ -209,10 +209,13 @@ class AnnotatePanel:
         self._drawn = []
         scene = s.client.scene
         for a in self.annotations:
-            p = np.asarray(a.points, float)
+            p = np.asarray(a.points, float).reshape(-1, 3)
+            if not len(p):  # a note without a place (e.g. a BCF topic without a viewpoint): listed only
+                continue
             colour = STATUS_COLORS[a.status]
-            self._drawn.append(scene.add_line_segments(f"/annotations/{a.annotation_id}/line",
-                                                       _segments(p, a.kind == "polygon"), colour, thickness=0.025))
+            if len(p) >= 2:
+                self._drawn.append(scene.add_line_segments(f"/annotations/{a.annotation_id}/line",
+                                                           _segments(p, a.kind == "polygon"), colour, thickness=0.025))
             text = a.title if a.kind != "measurement" else f"{a.title} ({a.length_m:.2f} m)"
             self._drawn.append(scene.add_label(f"/annotations/{a.annotation_id}/label", text,
                                                position=tuple(p[0] + [0, 0, 0.15])))
@@ -240,7 +243,7 @@ class AnnotatePanel:
             self.list_md.content = f"{len(self.annotations)} annotation(s)."
             return
         self.list_md.content = (f"{len(self.annotations)} annotation(s).  \n**{md_text(a.title)}** — {a.kind}, "
-                                f"{a.status}, {md_text(a.category or 'no category')}, {a.length_m:.2f} m, by "
+                                f"{a.status}, {md_text(a.category or 'no category')}, {_length(a)}by "
                                 f"{md_text(a.author)}{self._changed_by(a)}, {a.updated_at:%Y-%m-%d %H:%M} UTC  \n"
                                 f"{md_text(a.note)}")
 
@@ -290,6 +293,11 @@ class AnnotatePanel:
                 self.editing.revision = theirs.revision
         else:
             self.editing = None
+
+
+def _length(a: Annotation) -> str:
+    """The drawing's length for the list ('' for a note without a line)."""
+    return f"{a.length_m:.2f} m, " if len(a.points) >= 2 else ""
 
 
 def _segments(points: np.ndarray, closed: bool) -> np.ndarray:
