@@ -92,6 +92,13 @@ class Ui:
                                               and viewer.sessions[k].loaded), None), 60, "the browser's session")
         page.wait_for_selector("text=Cut above (m)", timeout=60_000)
 
+    @classmethod
+    def attach(cls, page, viewer, shots: Path, session) -> Ui:
+        """A page already open, with the session it got."""
+        ui = cls.__new__(cls)
+        ui.page, ui.viewer, ui.shots, ui.session = page, viewer, shots, session
+        return ui
+
     # -- the 3D canvas ---------------------------------------------------------------------------
     def canvas_box(self) -> dict:
         return self.page.locator("canvas").first.bounding_box()
