@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import getpass
 import logging
+import socket
 import threading
 import time
 from dataclasses import dataclass, field
@@ -224,7 +225,9 @@ class Viewer:
     def url(self) -> str:
         """The address browsers open (a shared token included: it is what opens the viewer)."""
         host, port = (self.proxy.host, self.proxy.port) if self.proxy else (self.server.get_host(), self.server.get_port())
-        url = f"http://{'localhost' if host in ('0.0.0.0', '127.0.0.1', '::') else host}:{port}"
+        if host in ("0.0.0.0", "::"):  # every interface: the name colleagues reach this machine by
+            host = socket.gethostname()
+        url = f"http://{'localhost' if host == '127.0.0.1' else host}:{port}"
         token = self.access.shared_token
         return f"{url}/?token={token}" if token else url
 
