@@ -617,6 +617,12 @@ def main(argv: list[str] | None = None) -> int:
         # Python flushes stdout again at exit; point it at /dev/null so that flush cannot fail.
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 141  # 128 + SIGPIPE, as a shell reports it
+    except OSError as exc:  # the machine's refusal (a full or read-only disk, no permission): named, no traceback
+        if args.debug:
+            traceback.print_exc()
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -62,12 +62,12 @@ def process(workspace: Workspace, site: str, version: str, *, configs: dict[str,
     for s in STAGES:
         cfg = configs.get(s.name) or s.config_type()
         ctx = StageContext(workspace, site, version, s.name, cfg, force=s.name in force)
-        results[s.name] = run_stage(ctx, s)
+        results[s.name] = run_stage(ctx, s, announce=True)
         if s.name == until:
             return results
     reference = previous_version(workspace, site, version)
     if reference is not None:
         cfg = replace(configs.get("compare") or CompareConfig(), reference=reference)
         ctx = StageContext(workspace, site, version, COMPARE.name, cfg, force=COMPARE.name in force)
-        results[COMPARE.name] = run_stage(ctx, COMPARE)
+        results[COMPARE.name] = run_stage(ctx, COMPARE, announce=True)
     return results

@@ -151,8 +151,9 @@ def is_current(ctx: StageContext, upstream: tuple[str, ...]) -> bool:
     return last["config"] == config_dict(ctx.config)
 
 
-def run_stage(ctx: StageContext, stage: Stage) -> dict | None:
-    """Run one stage unless it is done (or forced). Returns its summary, None when skipped.
+def run_stage(ctx: StageContext, stage: Stage, announce: bool = False) -> dict | None:
+    """Run one stage unless it is done (or forced), saying so on stderr first when ``announce``.
+    Returns its summary, None when skipped.
 
     Raises:
         MapreviewError: the stage failed; the failure (with its error) is recorded first.
@@ -164,7 +165,8 @@ def run_stage(ctx: StageContext, stage: Stage) -> dict | None:
         more = f" (and {len(damaged) - 1} more)" if len(damaged) > 1 else ""
         ctx.note(f"{damaged[0]}{more}: stage {stage.name} runs again to build its files again")
         ctx.force = True  # the same settings again, replacing what it stored
-    tqdm.write(f"{ctx.site}/{ctx.version} {stage.name}: running", file=sys.stderr)  # a log says where it was
+    if announce:  # a log of a long `process` says where it was
+        tqdm.write(f"{ctx.site}/{ctx.version} {stage.name}: running", file=sys.stderr)
     try:
         return stage.run(ctx)
     except (Exception, KeyboardInterrupt) as exc:

@@ -117,7 +117,12 @@ class Store:
         """
         if self._migrated:
             return self.migrations[-1].version
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise MapreviewError(f"{self.path.parent.parent}: cannot create the workspace folder "
+                                 f"{self.path.parent.name} there ({exc.strerror}); choose another with --workspace") \
+                from None
         latest = self.migrations[-1].version
         if self.path.exists() and self.schema_version() == latest:
             self._migrated = True

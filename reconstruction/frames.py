@@ -10,7 +10,9 @@ was left out, and why).
 from __future__ import annotations
 
 import hashlib
+import io
 import re
+import warnings
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -73,6 +75,8 @@ def _natural_key(name: str) -> list:
 
 #: Frames are at least this many pixels on each side (SIFT and the perception need some).
 MIN_SIDE_PX = 32
+#: The most pixels of a frame (a 4K video frame is 8.3 M, a phone's photo 12-50 M).
+MAX_PIXELS = 100_000_000
 
 
 def decode_image(path: Path) -> np.ndarray:
@@ -88,6 +92,10 @@ def decode_image(path: Path) -> np.ndarray:
         raise FrameSourceError(f"{path}: cannot read file: {exc.strerror}") from exc
     if not data:
         raise FrameSourceError(f"{path}: empty file")
+    size = _header_size(path, data)
+    if size is not None and size[0] * size[1] > MAX_PIXELS:
+        raise FrameSourceError(f"{path}: too large to map: {size[0]}x{size[1]} pixels (at most "
+                               f"{MAX_PIXELS / 1e6:.0f} megapixels; resize the frames)")
     image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     if image is None:
         raise FrameSourceError(f"{path}: cannot decode image (corrupt, or not an image despite its name)")
@@ -97,6 +105,27 @@ def decode_image(path: Path) -> np.ndarray:
         raise FrameSourceError(f"{path}: too small to map: {image.shape[1]}x{image.shape[0]} pixels "
                                f"(at least {MIN_SIDE_PX} on each side)")
     return image
+
+
+def _header_size(path: Path, data: bytes) -> tuple[int, int] | None:
+    """(width, height) from the image's header, without decoding its pixels (None: no header
+    Pillow knows; OpenCV then says whether it is an image).
+
+    Raises:
+        FrameSourceError: so large that Pillow refuses to open it (a decompression bomb).
+    """
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)  # judged here, by MAX_PIXELS
+            with Image.open(io.BytesIO(data)) as im:
+                return im.size
+    except Image.DecompressionBombError:  # Pillow's own, larger limit
+        raise FrameSourceError(f"{path}: too large to map: more than {MAX_PIXELS / 1e6:.0f} megapixels "
+                               "(resize the frames)") from None
+    except (UnidentifiedImageError, OSError, ValueError):
+        return None
 
 
 def read_timestamps(folder: Path) -> dict[str, float]:

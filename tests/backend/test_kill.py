@@ -223,7 +223,9 @@ def test_process_killed_at_random_points_of_every_stage_resumes_to_the_same_map(
         lines = _stderr_lines(proc)
         try:
             deadline = time.monotonic() + 120
-            while not any(f"s/v1 {stage}: running" in line for line in lines):
+            vdir = Workspace(ws).version_dir("s", "v1")  # ingest has begun when its frames folder has
+            while not (any(f"s/v1 {stage}: running" in line for line in lines) if stage != "ingest"
+                       else vdir.is_dir() and any(vdir.glob("frames-*"))):
                 assert proc.poll() is None and time.monotonic() < deadline, f"{stage} never ran: {''.join(lines)}"
                 time.sleep(0.01)
             wait = float(rng.uniform(0.05, 0.6)) * spans[stage]

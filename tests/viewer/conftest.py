@@ -99,6 +99,11 @@ class Ui:
         ui.page, ui.viewer, ui.shots, ui.session = page, viewer, shots, session
         return ui
 
+    def close(self) -> None:
+        """Close this browser (each one open is drawn by the one software GPU process: a test that
+        leaves browsers open slows every later one)."""
+        self.page.context.close()
+
     # -- the 3D canvas ---------------------------------------------------------------------------
     def canvas_box(self) -> dict:
         return self.page.locator("canvas").first.bounding_box()

@@ -249,6 +249,7 @@ def test_a_polyline_drawn_with_scene_clicks_persists(ui, ui_factory, viewer_ws):
     save_annotation(viewer_ws, "demo", "v1", Annotation(kind="measurement", points=[[0, 0, 0], [1, 0, 0]],
                                                           title="door width", author="other"))
     wait_for(lambda: len(other.session.annotate.annotations) == 2, 3.0, "the new annotation in the other browser")
+    other.close()
 
 
 def _download(ui, tmp_path, fmt: str) -> Path:
@@ -424,6 +425,7 @@ def test_a_site_without_a_map_shows_one_message_and_no_stale_map(ui_factory, vie
     wait_for(lambda: other.session.loaded is not None and other.session.loaded.view.site == "demo", 60, "demo again")
     other.settle(4)
     _assert_framed(other.canvas_pixels("18-after-the-site-switch"))
+    other.close()
 
 
 def test_two_browsers_editing_one_annotation_the_later_is_told_and_shown_the_other(ui_factory, viewer_ws):
@@ -460,3 +462,5 @@ def test_two_browsers_editing_one_annotation_the_later_is_told_and_shown_the_oth
     second.button("Save annotation").click()
     wait_for(lambda: next(a.note for a in list_annotations(viewer_ws, "demo", "v1")
                           if a.annotation_id == ann.annotation_id) == "too narrow", 10, "the second edit stored")
+    first.close()
+    second.close()
