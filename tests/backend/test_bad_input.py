@@ -10,6 +10,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pytest
 
 from backend.cli import main
 from backend.workspace import Workspace
@@ -90,3 +91,29 @@ def test_frames_without_texture_end_in_a_pose_error_that_says_so(tmp_path, capsy
     assert "error: s/v1: only 0 of 6 frames could be posed. 6 frames have too few features (blur or plain " \
            "surfaces)" in err and "Traceback" not in err
     assert len(_frames(ws)) == 6  # the frames stay
+
+
+def test_files_that_are_not_what_their_option_says_are_named(tmp_path, capsys):
+    from perception.image import PerceptionError
+    from perception.training import fit_boundary
+
+    src = tmp_path / "src"
+    src.mkdir()
+    for i in range(3):
+        cv2.imwrite(str(src / f"{i}.png"), _texture(i))
+    (src / "camera-intrinsics.txt").write_text("525 0 320\n0 525\n")  # two rows, one short
+    ws = tmp_path / "ws"
+    assert main(["--workspace", str(ws), "ingest", "s", "v1", str(src)]) == 0
+    bad = tmp_path / "boundaries.json"
+    bad.write_text('{"gap": {"weight": 1}}')
+    capsys.readouterr()
+    assert main(["--workspace", str(ws), "process", "s", "v1", "--boundaries", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {bad}: not an obstacle boundaries file from `mapreview train-obstacles`")
+    assert main(["--workspace", str(ws), "process", "s", "v1", "--until", "pose"]) == 2
+    err = capsys.readouterr().err
+    assert f"error: {src / 'camera-intrinsics.txt'}: not a 3x3 intrinsics matrix" in err and "Traceback" not in err
+    assert len(_frames(ws)) == 3  # nothing stored was harmed
+    # train-obstacles on frames of one class only: no boundary can be fitted, and it says why.
+    with pytest.raises(PerceptionError, match="needs frames with and without obstacles, got 4 of 4 with"):
+        fit_boundary(np.array([0.1, 0.2, 0.3, 0.4]), np.ones(4, bool))
