@@ -23,6 +23,7 @@ import http.cookies
 import ipaddress
 import secrets
 import threading
+import time
 import tomllib
 import urllib.error
 import urllib.request
@@ -43,6 +44,8 @@ COOKIE = "mapreview_token"
 #: The header carrying the proxy's one-time key to viser (set by the proxy only; a browser's own
 #: value is dropped).
 SESSION_HEADER = "X-Mapreview-Session"
+#: Seconds a key handed over by the proxy waits for its viser connection.
+PENDING_S = 60.0
 #: The largest websocket message passed on (viser's own limit).
 MAX_MESSAGE = 50 * 1024 * 1024
 
@@ -66,7 +69,9 @@ class Access:
     """The tokens that open the viewer (token -> user); none: open to whoever reaches it."""
 
     tokens: dict[str, User] = field(default_factory=dict)
-    _pending: dict[str, User] = field(default_factory=dict, repr=False)
+    #: One-time key -> (user, when handed over, time.monotonic()); a key not redeemed within
+    #: ``PENDING_S`` (its viser connection failed) is dropped.
+    _pending: dict[str, tuple[User, float]] = field(default_factory=dict, repr=False)
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
     @property
@@ -94,9 +99,11 @@ class Access:
 
     def hand_over(self, user: User) -> str:
         """A one-time key under which the viewer will find ``user`` (:meth:`user_of`)."""
-        key = secrets.token_urlsafe(24)
+        key, now = secrets.token_urlsafe(24), time.monotonic()
         with self._lock:
-            self._pending[key] = user
+            for old in [k for k, (_, at) in self._pending.items() if now - at > PENDING_S]:
+                del self._pending[old]
+            self._pending[key] = (user, now)
         return key
 
     def user_of(self, server: viser.ViserServer, client: viser.ClientHandle) -> User | None:
@@ -107,7 +114,8 @@ class Access:
             return User(None)
         key = _handshake_headers(server, client).get(SESSION_HEADER)
         with self._lock:
-            return self._pending.pop(key, None) if key else None
+            found = self._pending.pop(key, None) if key else None
+        return found[0] if found else None
 
     @classmethod
     def from_options(cls, host: str, token: str | None = None, users: str | Path | None = None) -> Access:
