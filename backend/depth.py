@@ -18,8 +18,8 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import io
 import json
-import os
 import shutil
 import time
 import zipfile
@@ -147,9 +147,9 @@ def _sweep_frame(job: dict) -> dict:
         step = (1.0 / job["near"] - 1.0 / job["far"]) / max(cfg.planes - 1, 1)
         depth = refine_depth(depth, K, greys[0], scale_intrinsics(K, fine[0] / w, fine[1] / h), pose, greys[1:],
                              poses, step, cfg)
-    tmp = out.with_name(f"raw-{job['idx']}.tmp.npz")
-    np.savez_compressed(tmp, depth=depth, score=score, seconds=time.perf_counter() - t0)
-    os.replace(tmp, out)  # whole or not there: a killed run leaves no half-written entry
+    raw = io.BytesIO()
+    np.savez_compressed(raw, depth=depth, score=score, seconds=time.perf_counter() - t0)
+    write_atomic(out, raw.getvalue())  # whole or not there: a killed run leaves no half-written entry
     return {"idx": job["idx"]}
 
 

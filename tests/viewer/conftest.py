@@ -175,12 +175,17 @@ class Ui:
         self.page.get_by_label(label, exact=True).click()
         self.page.get_by_role("option", name=option, exact=True).click()
 
-    def fill(self, label: str, text: str) -> None:
-        """Type into the text field of the row labelled ``label`` (viser's text labels are not
-        linked to their inputs; a slider's is the number box beside it)."""
-        field = self.page.locator(f"xpath=//*[normalize-space(text())='{label}']/ancestor::div"
-                                  "[contains(@class, 'mantine-Flex-root')][1]//*[self::input[not(@type='hidden')] or self::textarea]").first
-        field.fill(text)
+    def field(self, label: str):
+        """The text field of the row labelled ``label`` (viser's text labels are not linked to
+        their inputs; a slider's is the number box beside it)."""
+        return self.page.locator(f"xpath=//*[normalize-space(text())='{label}']/ancestor::div"
+                                 "[contains(@class, 'mantine-Flex-root')][1]//*[self::input[not(@type='hidden')] or self::textarea]").first
+
+    def fill(self, label: str, text: str, force: bool = False) -> None:
+        """Type into the text field of the row labelled ``label`` (``force``: without waiting
+        for the page to be still, as playwright does by default)."""
+        field = self.field(label)
+        field.fill(text, force=force)
         field.press("Tab")
 
 

@@ -104,8 +104,7 @@ def test_without_a_token_a_browser_gets_nothing_and_with_one_it_is_its_user(guar
     try:
         bob = Ui(context.new_page(), guarded, screenshots, url=f"{base}/?token={BOB}")
         assert bob.session.user == User("bob") and bob.session.author_name == "bob"
-        name_field = bob.page.locator("xpath=//*[normalize-space(text())='Your name']/ancestor::div"
-                                      "[contains(@class, 'mantine-Flex-root')][1]//input").first
+        name_field = bob.field("Your name")
         assert name_field.input_value() == "bob" and name_field.is_disabled()
         # A page opened later in the same browser needs no token in its address: the cookie has it.
         again = Ui(context.new_page(), guarded, screenshots, url=base)

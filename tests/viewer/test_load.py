@@ -44,13 +44,6 @@ def _seen_after(page, at: float) -> float:
     return page.evaluate("window.__seenAt") / 1000 - at
 
 
-def _fill(ui: Ui, label: str, text: str) -> None:
-    field = ui.page.locator(f"xpath=//*[normalize-space(text())='{label}']/ancestor::div"
-                            "[contains(@class, 'mantine-Flex-root')][1]//input").first
-    field.fill(text, force=True)
-    field.press("Tab")
-
-
 @pytest.fixture(scope="module")
 def viewer(viewer_ws):
     """The viewer with small map budgets: the ten browsers' software WebGL shares the test's two
@@ -135,7 +128,7 @@ def test_ten_browsers_open_frames_click_the_map_and_annotate_at_once(browser, vi
                 ui.click_canvas(fx, fy)
         for ui in uis:
             wait_for(lambda u=ui: len(u.session.annotate.points) == 2, 30, "both points of the measurement")
-            _fill(ui, "Title", f"gap seen by {ui.session.author.value}")
+            ui.fill("Title", f"gap seen by {ui.session.author.value}", force=True)
         for ui in uis:
             wait_for(lambda u=ui: u.session.annotate.title.value.startswith("gap seen by"), 20, "the title")
             ui.button("Save annotation").click(force=True)
