@@ -196,7 +196,7 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 def cmd_process(args: argparse.Namespace) -> int:
     from backend.perceive import PerceiveConfig
-    from backend.pipeline import process
+    from backend.pipeline import process_drives
     from backend.pose import PoseConfig
 
     ws = Workspace.resolve(args.workspace)
@@ -204,18 +204,19 @@ def cmd_process(args: argparse.Namespace) -> int:
         args.boundaries = str(ws.root / "obstacle-boundaries.json")  # refitted by `train-obstacles`
     configs = {"pose": _pose_config(args, PoseConfig().align.camera_height_m), "depth": _depth_config(args),
                "perceive": PerceiveConfig(perception=_perception_config(args))}
-    results = process(ws, args.site, args.version, configs=configs, force=tuple(args.force or ()), until=args.until)
-    for name, summary in results.items():
-        text = "already done" if summary is None else "done"
-        if name == "compare" and summary is not None:
-            text = (f"with {summary['reference']}: " + (", ".join(f"{n} {k}" for k, n in summary["changes"].items())
-                    if summary["status"] == "registered" else f"not registered ({summary['reason']})"))
-        print(f"{args.site}/{args.version} {name}: {text}")
+    done = process_drives(ws, args.site, args.version, configs=configs, force=tuple(args.force or ()), until=args.until)
     store = ws.store()
-    with store.reader() as con:
-        alignment = store.alignment(con, store.require_version(con, args.site, args.version))
-    for warning in [] if alignment is None else alignment.warnings():
-        print(f"warning: {args.site}/{args.version}: {warning}", file=sys.stderr)
+    for version, results in done.items():
+        for name, summary in results.items():
+            text = "already done" if summary is None else "done"
+            if name == "compare" and summary is not None:
+                text = (f"with {summary['reference']}: " + (", ".join(f"{n} {k}" for k, n in summary["changes"].items())
+                        if summary["status"] == "registered" else f"not registered ({summary['reason']})"))
+            print(f"{args.site}/{version} {name}: {text}")
+        with store.reader() as con:
+            alignment = store.alignment(con, store.require_version(con, args.site, version))
+        for warning in [] if alignment is None else alignment.warnings():
+            print(f"warning: {args.site}/{version}: {warning}", file=sys.stderr)
     return 0
 
 
@@ -419,6 +420,17 @@ def build_parser() -> argparse.ArgumentParser:
                             "true): each signs with their own name and changes only their own annotations, an admin "
                             "any")
 
+    def executor_options(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--executor", choices=("local", "ray"), default="local",
+                       help="where per-frame work (depth, perceive) and whole drives' SfM run: local (this machine's "
+                            "cores, the default) or ray (a Ray cluster; the workspace must be at the same path on "
+                            "every node)")
+        p.add_argument("--ray-address", metavar="ADDR",
+                       help="ray: the cluster to join (auto: the one this machine is a node of; HOST:6379: its head); "
+                            "default: a cluster of this machine alone, for this command")
+        p.add_argument("--ray-cpus", type=int, metavar="N",
+                       help="ray, a cluster of this machine alone: its CPUs (default: every core)")
+
     p = sub.add_parser("bench", parents=[common],
                        help="time every stage, from scratch, on the demo drive (and on real sequences): seconds per "
                             "frame, peak memory, threads, machine, package versions")
@@ -431,6 +443,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("demo", parents=[common], help="generate the demo site (two versions), ingest and process it")
     drive_options(p)
+    executor_options(p)
     p.add_argument("--no-view", action="store_true", help="stop before serving the viewer")
     view_options(p)
     p.set_defaults(func=cmd_demo)
@@ -504,7 +517,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("process", parents=[common], help="run the pipeline stages not yet done for SITE/VERSION")
     p.add_argument("site")
-    p.add_argument("version")
+    p.add_argument("version", nargs="+", help="one or more versions (with --executor ray processed at once)")
+    executor_options(p)
     pose_options(p)
     depth_options(p)
     perception_options(p)
@@ -602,6 +616,10 @@ def main(argv: list[str] | None = None) -> int:
     args.workspace = getattr(args, "workspace", None)
     args.debug = getattr(args, "debug", False)
     try:
+        if getattr(args, "executor", "local") != "local":
+            from backend.workers import Executor, use_executor
+
+            use_executor(Executor(args.executor, args.ray_address, args.ray_cpus))
         return args.func(args)
     except (MapreviewError, PerceptionError) as exc:
         if args.debug:

@@ -12,7 +12,7 @@ from pathlib import Path
 
 from backend.export import export_map
 from backend.ingest import INGEST, IngestConfig
-from backend.pipeline import process
+from backend.pipeline import process_drives
 from backend.stage import StageContext, run_stage
 from backend.workspace import Workspace
 from data.demo_drive import DriveConfig, generate_site
@@ -48,14 +48,13 @@ def run_demo(workspace: Workspace, cfg: DriveConfig = DriveConfig()) -> dict:
     drive = ensure_demo_drive(workspace, cfg)
     site = make_site(cfg)
     name, versions = site.name, site.layout.versions
-    done = {}
     for version in versions:
         # The drive is rendered at the rate it should be used at: keep every frame.
         ingest_cfg = IngestConfig(source=str(drive / version), fps=0.0)
         ctx = StageContext(workspace, name, version, "ingest", ingest_cfg, force=True)
         if not INGEST.is_done(ctx):
             run_stage(ctx, INGEST)
-        done[version] = process(workspace, name, version)
+    done = process_drives(workspace, name, list(versions))
     exports = {}
     for version in versions:
         # Exported again when the map was fused again (or a file is missing); else kept.

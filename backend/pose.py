@@ -18,8 +18,9 @@ import numpy as np
 
 from backend.errors import MapreviewError
 from backend.stage import Stage, StageContext, config_dict
+from backend.workers import current_executor, run_task
 from reconstruction.align import AlignConfig
-from reconstruction.posing import pose_drive
+from reconstruction.posing import PosedDrive, pose_drive
 from reconstruction.sfm import SfmConfig, SfmError, configure_logging, with_intrinsics
 
 #: The tables this stage fills for a version (besides the pose columns of ``frames``).
@@ -104,7 +105,11 @@ def run(ctx: StageContext) -> dict:
         bar.refresh()
 
     try:
-        posed = pose_drive(image_dir, names, work, cfg.sfm, cfg.align, [r[2] for r in rows], progress)
+        if current_executor().kind == "local":
+            posed = pose_drive(image_dir, names, work, cfg.sfm, cfg.align, [r[2] for r in rows], progress)
+        else:  # the whole drive as one task, on a node of the cluster
+            bar.set_description(f"{ctx.site}/{ctx.version} pose: SfM on {current_executor().kind}")
+            posed = run_task(_pose_task, image_dir, names, work, cfg, [r[2] for r in rows])
     except SfmError as exc:
         raise MapreviewError(f"{ctx.site}/{ctx.version}: {exc} (pycolmap log: {work}/pycolmap.log.*)") from None
     finally:
@@ -167,6 +172,13 @@ def run(ctx: StageContext) -> dict:
                "timings": model.timings | {"total_s": seconds}, "seconds_per_frame": seconds / len(names)}
     ctx.commit(write, summary)
     return summary
+
+
+def _pose_task(image_dir: Path, names: list[str], work: Path, cfg: PoseConfig,
+               timestamps: list[float | None]) -> PosedDrive:
+    """:func:`pose_drive` in a worker of another executor, pycolmap's log in ``work`` as here."""
+    configure_logging(work / "pycolmap.log.")
+    return pose_drive(image_dir, names, work, cfg.sfm, cfg.align, timestamps)
 
 
 def _ranges(frames: list[int]) -> str:

@@ -1,4 +1,11 @@
-"""Running per-frame jobs on both cores: spawned worker processes.
+"""Running per-frame jobs on both cores (spawned worker processes), or on a Ray cluster.
+
+The executor (:class:`Executor`, chosen once per command by ``--executor``) decides where
+:func:`process_map`'s jobs and :func:`run_task`'s whole-drive work run: ``local``, here and in
+worker processes; ``ray``, as Ray actors and tasks on a cluster (a local one of this machine's
+cores, or one joined by address). Either way the calling process alone opens the store: jobs
+read and write files of the workspace (which every Ray node must see at the same path) and
+hand their results back. The same jobs give the same results on either executor.
 
 Workers are spawned, not forked: a fork of a process that runs pycolmap or onnxruntime threads
 can deadlock (it did, in the test suite). Job functions must be module-level (picklable).
@@ -21,10 +28,12 @@ import multiprocessing
 import os
 import signal
 import sys
+import threading
 from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
 from functools import partial
-from typing import Any
+from typing import Any, Literal
 
 import cv2
 from threadpoolctl import threadpool_limits
@@ -32,6 +41,40 @@ from threadpoolctl import threadpool_limits
 _SPAWN = multiprocessing.get_context("spawn")
 _PR_SET_PDEATHSIG = 1  #: prctl(2)
 _init_error: Exception | None = None  #: what this worker's initializer raised
+
+
+@dataclass(frozen=True)
+class Executor:
+    """Where per-frame jobs and whole-drive work run (module doc)."""
+
+    kind: Literal["local", "ray"] = "local"
+    #: Ray: the cluster to join (``auto``: the one this machine is a node of; ``HOST:6379``: its
+    #: head's address); None: start a cluster of this machine alone, for this command.
+    address: str | None = None
+    #: Ray, a cluster of this machine alone: its CPUs (None: every core).
+    cpus: int | None = None
+
+
+_executor = Executor()
+_ray_lock = threading.Lock()
+
+
+def use_executor(executor: Executor) -> None:
+    """Run this process's later jobs on ``executor`` (a command calls it once, before any job);
+    Ray's cluster is started or joined here, so that a wrong address is told before any work.
+
+    Raises:
+        backend.errors.MapreviewError: Ray is not installed, or no cluster answers.
+    """
+    global _executor
+    _executor = executor
+    if executor.kind == "ray":
+        _ray()
+
+
+def current_executor() -> Executor:
+    """The executor jobs run on now."""
+    return _executor
 
 
 def _die_with_parent(parent: int) -> None:
@@ -47,9 +90,10 @@ def _die_with_parent(parent: int) -> None:
         os._exit(1)
 
 
-def _single_threaded(parent: int, init: Callable[..., None] | None, args: tuple) -> None:
+def _single_threaded(parent: int | None, init: Callable[..., None] | None, args: tuple) -> None:
     global _init_error
-    _die_with_parent(parent)
+    if parent is not None:
+        _die_with_parent(parent)
     cv2.setNumThreads(1)  # one process per core already
     threadpool_limits(1)
     if init is not None:
@@ -66,6 +110,16 @@ def _job(fn: Callable[[Any], Any], job: Any) -> Any:
     return fn(job)
 
 
+class _RayWorker:
+    """A Ray actor: one worker process, set up as a local worker is, that runs jobs."""
+
+    def __init__(self, init: Callable[..., None] | None, args: tuple) -> None:
+        _single_threaded(None, init, args)  # Ray ends its workers with the job that started them
+
+    def run(self, fn: Callable[[Any], Any], job: Any) -> Any:
+        return _job(fn, job)
+
+
 def default_workers() -> int:
     """Worker processes when none are asked for: one per core, at most 2."""
     return min(2, os.cpu_count() or 1)
@@ -75,8 +129,12 @@ def process_map(fn: Callable[[Any], Any], jobs: list, workers: int = 0,
                 progress: Callable[[int, int], None] | None = None,
                 initializer: Callable[..., None] | None = None, initargs: tuple = ()) -> Iterator:
     """``fn(job)`` for each job, results in order, in ``workers`` processes (0: one per core,
-    at most 2; 1: in this process). ``initializer(*initargs)`` runs once per worker;
-    ``progress(done, total)`` is called after each job."""
+    at most 2; 1: in this process); on Ray, ``workers`` actors (0: one per CPU of the cluster).
+    ``initializer(*initargs)`` runs once per worker; ``progress(done, total)`` is called after
+    each job."""
+    if _executor.kind == "ray":
+        yield from _ray_map(fn, jobs, workers, progress, initializer, initargs)
+        return
     workers = workers or default_workers()
     if workers <= 1:
         if initializer is not None:
@@ -95,3 +153,96 @@ def process_map(fn: Callable[[Any], Any], jobs: list, workers: int = 0,
     finally:
         if pool is not None:
             pool.shutdown(cancel_futures=True)
+
+
+def run_task(fn: Callable[..., Any], *args: Any, cpus: int = 2) -> Any:
+    """``fn(*args)`` (a module-level function): here on the local executor, as one Ray task of
+    ``cpus`` CPUs (at most a node's) on Ray; whatever it raises is raised here."""
+    if _executor.kind != "ray":
+        return fn(*args)
+    ray = _ray()
+    node_cpus = max((int(n["Resources"].get("CPU", 0)) for n in ray.nodes() if n["Alive"]), default=1)
+    task = ray.remote(num_cpus=max(1, min(cpus, node_cpus)), max_retries=0)(fn)
+    return _ray_get(ray, task.remote(*args))
+
+
+def _ray_map(fn: Callable[[Any], Any], jobs: list, workers: int, progress: Callable[[int, int], None] | None,
+             initializer: Callable[..., None] | None, initargs: tuple) -> Iterator:
+    """:func:`process_map` on Ray: ``workers`` actors (0: one per CPU of the cluster) of one CPU."""
+    if not jobs:
+        return
+    ray = _ray()
+    from ray.util import ActorPool
+
+    n = min(len(jobs), workers or max(1, int(ray.cluster_resources().get("CPU", 1))))
+    actor = ray.remote(num_cpus=1, max_restarts=0)(_RayWorker)
+    actors = [actor.remote(initializer, initargs) for _ in range(n)]
+    try:
+        pool = ActorPool(actors)
+        for i, ref in enumerate(pool.map(lambda a, job: a.run.remote(fn, job), jobs)):
+            if progress:
+                progress(i + 1, len(jobs))
+            yield ref
+    except ray.exceptions.RayError as exc:
+        raise _unwrapped(exc) from None
+    finally:
+        for a in actors:
+            ray.kill(a)
+
+
+def _ray_get(ray: Any, ref: Any) -> Any:
+    try:
+        return ray.get(ref)
+    except ray.exceptions.RayError as exc:
+        raise _unwrapped(exc) from None
+
+
+def _unwrapped(exc: Exception) -> Exception:
+    """What a Ray job raised, as it raised it (a MapreviewError stays one), else Ray's own
+    reason (a worker that died, a node lost) as a MapreviewError."""
+    from backend.errors import MapreviewError
+
+    cause = getattr(exc, "cause", None)
+    if isinstance(cause, Exception):
+        return cause
+    first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    return MapreviewError(f"Ray: {first}")
+
+
+def _ray() -> Any:
+    """The ray module, joined to the executor's cluster (once per process)."""
+    from backend.errors import MapreviewError
+
+    try:
+        import ray
+    except ImportError:
+        raise MapreviewError("--executor ray needs Ray: pip install 'ray>=2.40,<3'") from None
+    with _ray_lock:  # the drives' threads (backend.pipeline.process_drives) join once
+        if not ray.is_initialized():
+            env = {k: v for k, v in os.environ.items() if k.startswith("MAPREVIEW_")}
+            _reachable(_executor.address)
+            try:
+                ray.init(address=_executor.address, num_cpus=_executor.cpus if _executor.address is None else None,
+                         include_dashboard=False, log_to_driver=False, logging_level="ERROR",
+                         runtime_env={"env_vars": env} if env else None)
+            except (ConnectionError, RuntimeError, ValueError) as exc:
+                where = _executor.address or "a cluster of this machine"
+                raise MapreviewError(f"Ray: cannot start or join {where}: {exc}") from None
+    return ray
+
+
+def _reachable(address: str | None) -> None:
+    """A cluster's ``HOST:PORT`` must take a connection within a few seconds (Ray itself keeps
+    retrying an address that does not answer for minutes)."""
+    import socket
+
+    from backend.errors import MapreviewError
+
+    if address is None or address == "auto" or "://" in address:
+        return
+    host, _, port = address.rpartition(":")
+    try:
+        socket.create_connection((host or "127.0.0.1", int(port)), timeout=5).close()
+    except (OSError, ValueError) as exc:
+        raise MapreviewError(f"Ray: cannot start or join {address}: no cluster answers there "
+                             f"({exc.strerror or exc}); a head node's address is HOST:6379") from None

@@ -1,0 +1,95 @@
+"""`--executor ray`: the same drives on a local Ray cluster give the local run's results."""
+
+from __future__ import annotations
+
+import hashlib
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from backend.cli import main
+from backend.workspace import Workspace
+
+FRAMES = 20
+
+
+def _drive(small_drive: Path, folder: Path, version: str) -> Path:
+    """The first frames of one version of the small demo drive (links) with its intrinsics."""
+    folder.mkdir(parents=True)
+    for name in sorted(p.name for p in (small_drive / version).glob("frame-*.color.png"))[:FRAMES]:
+        (folder / name).symlink_to(small_drive / version / name)
+    (folder / "camera-intrinsics.txt").symlink_to(small_drive / version / "camera-intrinsics.txt")
+    return folder
+
+
+def _outcome(ws: Path) -> dict:
+    """What the processed versions hold: poses, verdicts, maps, changes, and every depth and
+    label image's bytes (by name)."""
+    store = Workspace(ws).store()
+    with store.reader() as con:
+        got = {
+            "frames": con.execute("SELECT v.name, idx, registered FROM frames JOIN versions v USING (version_id) "
+                                  "ORDER BY ALL").fetchall(),
+            "poses": np.array(con.execute("SELECT cam_from_world FROM frames WHERE registered ORDER BY version_id, idx")
+                              .fetchall(), float).reshape(-1, 12),
+            "verdicts": con.execute("SELECT version_id, frame_idx, module, verdict FROM detections ORDER BY ALL")
+                        .fetchall(),
+            "maps": con.execute("SELECT version_id, vertices, faces, labels FROM maps ORDER BY ALL").fetchall(),
+            "changes": con.execute("SELECT kind, label FROM change_objects ORDER BY ALL").fetchall(),
+        }
+    # By version, stage and name (a folder's name has the run's id, which differs between runs).
+    got["images"] = {(p.parts[-4], p.parts[-3], p.name): hashlib.sha256(p.read_bytes()).hexdigest()
+                     for stage in ("depth", "perception") for p in Workspace(ws).root.glob(f"sites/s/*/{stage}/*/*.png")}
+    return got
+
+
+def _ray_processes() -> list[str]:
+    out = subprocess.run(["ps", "-eo", "args"], capture_output=True, text=True).stdout.splitlines()
+    return [line for line in out if "raylet" in line or "gcs_server" in line or "ray::" in line]
+
+
+@pytest.mark.slow
+def test_two_drives_on_a_local_ray_cluster_match_the_local_run(tmp_path, small_drive):
+    pytest.importorskip("ray")
+    before = _ray_processes()
+    runs = {}
+    for executor in ("local", "ray"):
+        ws = tmp_path / executor
+        for version in ("v1", "v2"):
+            src = _drive(small_drive, tmp_path / f"{executor}-{version}", version)
+            assert main(["--workspace", str(ws), "ingest", "s", version, str(src), "--fps", "0"]) == 0
+        # In a process of its own, as a user runs it: Ray's cluster ends with that process.
+        cmd = [sys.executable, "-m", "backend.cli", "--workspace", str(ws), "process", "s", "v1", "v2",
+               "--executor", executor, "--ray-cpus", "2"]
+        t0 = time.perf_counter()
+        out = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=Path(__file__).parents[2])
+        print(executor, time.perf_counter() - t0)
+        assert out.returncode == 0, out.stderr
+        assert "s/v2 compare: with v1:" in out.stdout, out.stdout
+        runs[executor] = _outcome(ws)
+    local, ray = runs["local"], runs["ray"]
+    assert len(local["frames"]) == 2 * FRAMES and all(r[2] for r in local["frames"])
+    assert ray["frames"] == local["frames"]
+    assert np.abs(ray["poses"] - local["poses"]).max() < 1e-9
+    assert ray["verdicts"] == local["verdicts"] and len(local["verdicts"]) > 2 * FRAMES
+    assert ray["maps"] == local["maps"] and len(local["maps"]) == 2
+    assert ray["changes"] == local["changes"]
+    assert len(local["images"]) > 4 * FRAMES and ray["images"] == local["images"]
+    assert _ray_processes() == before  # no Ray process outlives the command
+
+
+def test_an_unreachable_ray_cluster_is_one_error_line(tmp_path, small_drive, capsys):
+    pytest.importorskip("ray")
+    ws = tmp_path / "ws"
+    src = _drive(small_drive, tmp_path / "src", "v1")
+    assert main(["--workspace", str(ws), "ingest", "s", "v1", str(src), "--fps", "0"]) == 0
+    assert main(["--workspace", str(ws), "process", "s", "v1", "--executor", "ray",
+                 "--ray-address", "127.0.0.1:9"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: Ray: cannot start or join 127.0.0.1:9") and "Traceback" not in err
+    with Workspace(ws).store().reader() as con:  # told before any work
+        assert con.execute("SELECT stage, status FROM runs ORDER BY run_id").fetchall() == [("ingest", "done")]
