@@ -62,6 +62,13 @@ class SfmConfig:
     #: and picked a poor pair in 2 of 3 runs on 7-Scenes (ATE 7.5 and 10.7 cm instead of 2.3);
     #: at 8 degrees the first search succeeds (2.30 cm in 3 of 3 runs, 4 degrees likewise).
     init_min_tri_angle_deg: float = 8.0
+    #: Global bundle adjustment leaves out the points that frames with many others already
+    #: constrain (COLMAP's ``ba_global_ignore_redundant_points3D``; off in COLMAP): on a slow
+    #: drive every point is seen by many frames, and global BA was most of the mapping time.
+    ba_global_skip_redundant: bool = True
+    #: Global BA runs when the model has grown by this ratio in frames or points since the last
+    #: (COLMAP's ``ba_global_frames_ratio`` / ``points_ratio``, 1.1); local BA runs at every frame.
+    ba_global_growth: float = 1.25
     #: COLMAP camera model shared by all frames of the drive.
     camera_model: str = "SIMPLE_RADIAL"
     #: Known pinhole intrinsics (fx, fy, cx, cy) in pixels; None: estimated (self-calibration).
@@ -357,6 +364,8 @@ def _incremental_options(cfg: SfmConfig) -> pycolmap.IncrementalPipelineOptions:
     opts = pycolmap.IncrementalPipelineOptions()
     refine = cfg.intrinsics is None if cfg.refine_intrinsics is None else cfg.refine_intrinsics
     opts.mapper.init_min_tri_angle = cfg.init_min_tri_angle_deg
+    opts.mapper.ba_global_ignore_redundant_points3D = cfg.ba_global_skip_redundant
+    opts.ba_global_frames_ratio = opts.ba_global_points_ratio = cfg.ba_global_growth
     opts.ba_refine_focal_length = refine
     opts.ba_refine_extra_params = refine
     opts.num_threads, opts.random_seed = _threads(cfg), _seed(cfg)
