@@ -616,6 +616,9 @@ def main(argv: list[str] | None = None) -> int:
     args.workspace = getattr(args, "workspace", None)
     args.debug = getattr(args, "debug", False)
     try:
+        if getattr(args, "executor", "local") == "local" and (getattr(args, "ray_address", None)
+                                                              or getattr(args, "ray_cpus", None)):
+            raise MapreviewError("--ray-address and --ray-cpus are for --executor ray")
         if getattr(args, "executor", "local") != "local":
             from backend.workers import Executor, use_executor
 

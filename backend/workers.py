@@ -38,6 +38,8 @@ from typing import Any, Literal
 import cv2
 from threadpoolctl import threadpool_limits
 
+from backend.errors import MapreviewError
+
 _SPAWN = multiprocessing.get_context("spawn")
 _PR_SET_PDEATHSIG = 1  #: prctl(2)
 _init_error: Exception | None = None  #: what this worker's initializer raised
@@ -200,8 +202,6 @@ def _ray_get(ray: Any, ref: Any) -> Any:
 def _unwrapped(exc: Exception) -> Exception:
     """What a Ray job raised, as it raised it (a MapreviewError stays one), else Ray's own
     reason (a worker that died, a node lost) as a MapreviewError."""
-    from backend.errors import MapreviewError
-
     cause = getattr(exc, "cause", None)
     if isinstance(cause, Exception):
         return cause
@@ -211,8 +211,6 @@ def _unwrapped(exc: Exception) -> Exception:
 
 def _ray() -> Any:
     """The ray module, joined to the executor's cluster (once per process)."""
-    from backend.errors import MapreviewError
-
     try:
         import ray
     except ImportError:
@@ -235,8 +233,6 @@ def _reachable(address: str | None) -> None:
     """A cluster's ``HOST:PORT`` must take a connection within a few seconds (Ray itself keeps
     retrying an address that does not answer for minutes)."""
     import socket
-
-    from backend.errors import MapreviewError
 
     if address is None or address == "auto" or "://" in address:
         return
