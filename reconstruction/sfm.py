@@ -138,10 +138,11 @@ class SparseModel:
 
 def configure_logging(log_prefix: Path | None) -> None:
     """Send pycolmap's (glog) messages to files ``log_prefix`` + date-time + pid instead of the
-    terminal (errors still reach the terminal); None: drop them."""
+    terminal (only a fatal one still reaches it: its ERROR lines, such as "Failed to create any
+    sparse model", stay in the log, which the pose stage's own error names); None: drop them."""
     pycolmap.logging.alsologtostderr = False
     pycolmap.logging.logtostderr = False
-    pycolmap.logging.stderrthreshold = 2
+    pycolmap.logging.stderrthreshold = 3
     if log_prefix is not None:
         log_prefix.parent.mkdir(parents=True, exist_ok=True)
     # The INFO file holds every level; no separate WARNING / ERROR files.

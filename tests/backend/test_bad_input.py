@@ -4,6 +4,7 @@ duplicate files are in test_ingest.py, an older store in test_store.py)."""
 
 from __future__ import annotations
 
+import re
 import struct
 import zlib
 from pathlib import Path
@@ -78,18 +79,19 @@ def test_a_workspace_that_cannot_be_made_is_named_not_a_traceback(tmp_path, caps
         assert err.startswith(f"error: {Path(ws).parent}: cannot create the workspace folder") and "Traceback" not in err
 
 
-def test_frames_without_texture_end_in_a_pose_error_that_says_so(tmp_path, capsys):
+def test_frames_without_texture_end_in_a_pose_error_that_says_so(tmp_path, capfd):
     src = tmp_path / "src"
     src.mkdir()
     for i in range(6):  # a white wall filmed from a standing robot: nothing to match
         cv2.imwrite(str(src / f"{i}.png"), np.full((240, 320, 3), 200 + i, np.uint8))
     ws = tmp_path / "ws"
     assert main(["--workspace", str(ws), "ingest", "s", "v1", str(src)]) == 0
-    capsys.readouterr()
+    capfd.readouterr()
     assert main(["--workspace", str(ws), "process", "s", "v1", "--until", "pose"]) == 2
-    err = capsys.readouterr().err
+    err = capfd.readouterr().err  # what reaches the terminal, pycolmap's own lines included
     assert "error: s/v1: only 0 of 6 frames could be posed. 6 frames have too few features (blur or plain " \
            "surfaces)" in err and "Traceback" not in err
+    assert not re.search(r"^[EWF]\d{4}", err, re.M), err  # glog's ERROR lines stay in pycolmap's log
     assert len(_frames(ws)) == 6  # the frames stay
 
 
