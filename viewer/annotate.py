@@ -142,8 +142,8 @@ class AnnotatePanel:
         if len(p) >= 2:
             length = path_length(p, closed)
             text += f", **{length:.2f} m**" + (" (distance)" if self.tool.value == "measurement" else " long")
-        if self.editing is not None:
-            text += f"  \nreshaping “{self.editing.title}”"
+        if self.editing is not None:  # reshape: a tool is on; edit: the fields only
+            text += f"  \n{'reshaping' if self.drawing else 'editing'} “{md_text(self.editing.title)}”"
         if self.link is not None:
             text += f"  \nfor change #{self.link[3]} of {self.link[2]} against {self.link[1]}"
         self.progress.content = text

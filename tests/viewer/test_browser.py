@@ -441,6 +441,7 @@ def test_two_browsers_editing_one_annotation_the_later_is_told_and_shown_the_oth
         wait_for(lambda u=u: u.session.annotate.pick.value == name, 5, "the annotation picked")
         u.button("edit").click()
         wait_for(lambda u=u: u.session.annotate.editing is not None, 5, "the edit")
+        assert "editing “shelf gap”" in u.session.annotate.progress.content  # (a reshape says "reshaping")
     first.fill("Note", "the gap is 1.5 m: enough for the robot")
     wait_for(lambda: first.session.annotate.note.value.startswith("the gap is 1.5 m"), 5, "the first note")
     first.page.keyboard.press("Escape")  # the Tab after the note opened the Status list
