@@ -27,6 +27,7 @@ from backend.pipeline import process
 from backend.stage import StageContext, package_versions, run_stage
 from backend.workers import default_workers
 from backend.workspace import Workspace
+from reconstruction.sfm import SfmConfig
 
 #: Seconds between memory samples.
 SAMPLE_S = 0.2
@@ -91,7 +92,8 @@ def machine() -> dict:
 def threads() -> dict:
     """The parallelism the stages use on this machine."""
     workers = default_workers()
-    return {"cores": len(os.sched_getaffinity(0)), "sfm": "all cores (pycolmap), one when deterministic", "depth_workers": workers,
+    sfm = "1 (deterministic, seeded)" if SfmConfig().deterministic else "all cores (pycolmap)"
+    return {"cores": len(os.sched_getaffinity(0)), "sfm": sfm, "depth_workers": workers,
             "perceive_workers": workers, "worker_threads": 1, "fuse": "open3d's own"}
 
 

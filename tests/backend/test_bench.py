@@ -32,6 +32,7 @@ def test_bench_times_every_stage_of_both_versions_with_their_workers_memory(tmp_
     assert {"machine", "threads", "stages", "end_to_end_seconds_per_frame", "packages"} <= set(d)
     assert d["stages"]["pose"]["seconds_per_frame"] == drive.stages["pose"].seconds_per_frame
     assert d["machine"]["cores"] >= 1 and d["threads"]["depth_workers"] >= 1 and d["packages"]["pycolmap"]
+    assert d["threads"]["sfm"] == "1 (deterministic, seeded)"  # the suite runs SfM seeded (tests/conftest.py)
     # The store keeps what the bench made: both maps, and the comparison.
     with ws.store().reader() as con:
         assert con.execute("SELECT count(*) FROM maps").fetchone() == (2,)
