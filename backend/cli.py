@@ -616,13 +616,13 @@ def main(argv: list[str] | None = None) -> int:
     args.workspace = getattr(args, "workspace", None)
     args.debug = getattr(args, "debug", False)
     try:
-        if getattr(args, "executor", "local") == "local" and (getattr(args, "ray_address", None)
-                                                              or getattr(args, "ray_cpus", None)):
+        executor = getattr(args, "executor", "local")
+        if executor == "local" and (getattr(args, "ray_address", None) or getattr(args, "ray_cpus", None)):
             raise MapreviewError("--ray-address and --ray-cpus are for --executor ray")
-        if getattr(args, "executor", "local") != "local":
-            from backend.workers import Executor, use_executor
+        from backend.workers import Executor, use_executor
 
-            use_executor(Executor(args.executor, args.ray_address, args.ray_cpus))
+        # Every command sets its own (main runs many commands in one process in the tests).
+        use_executor(Executor(executor, getattr(args, "ray_address", None), getattr(args, "ray_cpus", None)))
         return args.func(args)
     except (MapreviewError, PerceptionError) as exc:
         if args.debug:

@@ -62,16 +62,17 @@ _ray_lock = threading.Lock()
 
 
 def use_executor(executor: Executor) -> None:
-    """Run this process's later jobs on ``executor`` (a command calls it once, before any job);
+    """Run this process's later jobs on ``executor`` (each command sets it, before any job);
     Ray's cluster is started or joined here, so that a wrong address is told before any work.
 
     Raises:
-        backend.errors.MapreviewError: Ray is not installed, or no cluster answers.
+        backend.errors.MapreviewError: Ray is not installed, or no cluster answers (the
+            executor is then left as it was).
     """
     global _executor
-    _executor = executor
     if executor.kind == "ray":
-        _ray()
+        _join(executor)
+    _executor = executor
 
 
 def current_executor() -> Executor:
@@ -211,6 +212,11 @@ def _unwrapped(exc: Exception) -> Exception:
 
 def _ray() -> Any:
     """The ray module, joined to the executor's cluster (once per process)."""
+    return _join(_executor)
+
+
+def _join(executor: Executor) -> Any:
+    """The ray module, joined to ``executor``'s cluster unless this process already is."""
     try:
         import ray
     except ImportError:
@@ -218,13 +224,13 @@ def _ray() -> Any:
     with _ray_lock:  # the drives' threads (backend.pipeline.process_drives) join once
         if not ray.is_initialized():
             env = {k: v for k, v in os.environ.items() if k.startswith("MAPREVIEW_")}
-            _reachable(_executor.address)
+            _reachable(executor.address)
             try:
-                ray.init(address=_executor.address, num_cpus=_executor.cpus if _executor.address is None else None,
+                ray.init(address=executor.address, num_cpus=executor.cpus if executor.address is None else None,
                          include_dashboard=False, log_to_driver=False, logging_level="ERROR",
                          runtime_env={"env_vars": env} if env else None)
             except (ConnectionError, RuntimeError, ValueError) as exc:
-                where = _executor.address or "a cluster of this machine"
+                where = executor.address or "a cluster of this machine"
                 raise MapreviewError(f"Ray: cannot start or join {where}: {exc}") from None
     return ray
 

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from backend.cli import main
+from backend.workers import Executor, current_executor
 from backend.workspace import Workspace
 
 FRAMES = 20
@@ -67,7 +68,7 @@ def test_two_drives_on_a_local_ray_cluster_match_the_local_run(tmp_path, small_d
                "--executor", executor, "--ray-cpus", "2"]
         t0 = time.perf_counter()
         out = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=Path(__file__).parents[2])
-        print(executor, time.perf_counter() - t0)
+        print(f"\n{executor}: two drives processed in {time.perf_counter() - t0:.1f} s")
         assert out.returncode == 0, out.stderr
         assert "s/v2 compare: with v1:" in out.stdout, out.stdout
         runs[executor] = _outcome(ws)
@@ -91,5 +92,6 @@ def test_an_unreachable_ray_cluster_is_one_error_line(tmp_path, small_drive, cap
                  "--ray-address", "127.0.0.1:9"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("error: Ray: cannot start or join 127.0.0.1:9") and "Traceback" not in err
+    assert current_executor() == Executor()  # the next command in this process runs here, not on Ray
     with Workspace(ws).store().reader() as con:  # told before any work
         assert con.execute("SELECT stage, status FROM runs ORDER BY run_id").fetchall() == [("ingest", "done")]

@@ -87,7 +87,7 @@ def test_toggling_layers_changes_the_scene(ui):
     ui.choose("Colour by", "confidence")
     wait_for(lambda: ui.page.get_by_text("label confidence", exact=False).count() == 1, 10, "the confidence scale")
     assert ui.page.get_by_text("0.75", exact=True).count() == 1
-    assert ui.page.get_by_text("obstacle", exact=True).count() == 0  # no label legend
+    wait_for(lambda: ui.page.get_by_text("obstacle", exact=True).count() == 0, 10, "no label legend")
     ui.choose("Colour by", "label")
     wait_for(lambda: ui.page.get_by_text("obstacle", exact=True).count() >= 1, 10, "the label legend back")
 
