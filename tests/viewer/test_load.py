@@ -104,6 +104,7 @@ def test_ten_browsers_open_frames_click_the_map_and_annotate_at_once(browser, vi
                 opens.append(_seen_after(ui.page, at))
                 assert ui.session.inspector.current.idx == want
 
+        phases = {"frames opened": time.monotonic() - t0}
         # Map clicks, then a measurement drawn by each, all sent before any answer is awaited.
         # Everyone looks down at the floor beside frame 16 (the first view's centre may be a frustum).
         T = uis[0].session.loaded.view.frame(16).world_from_cam
@@ -118,6 +119,7 @@ def test_ten_browsers_open_frames_click_the_map_and_annotate_at_once(browser, vi
         for ui in uis:
             wait_for(lambda u=ui: u.session.last_selection is not None, 30, "the map click's frames")
             assert np.linalg.norm(ui.session.last_selection[0] - spots[0][2]) < 0.1
+        phases["map clicked"] = time.monotonic() - t0
         for ui in uis:  # (force: the pages' animation frames are slow; waiting for two of them per click stalls)
             ui.page.get_by_role("tab", name="Annotate").click(force=True)
             ui.session.annotate.tool.value = "measurement"  # the tool's dropdown is the browser's, not the server's, work
@@ -129,12 +131,14 @@ def test_ten_browsers_open_frames_click_the_map_and_annotate_at_once(browser, vi
         for ui in uis:
             wait_for(lambda u=ui: len(u.session.annotate.points) == 2, 30, "both points of the measurement")
             ui.fill("Title", f"gap seen by {ui.session.author.value}", force=True)
+        phases["drawn"] = time.monotonic() - t0
         for ui in uis:
             wait_for(lambda u=ui: u.session.annotate.title.value.startswith("gap seen by"), 20, "the title")
             ui.button("Save annotation").click(force=True)
         stored = wait_for(lambda: (a := list_annotations(viewer_ws, "demo", "v1")) and
                           len(a) == annotations_before + CLIENTS and a, 30, "every annotation stored")
         assert sorted(a.author for a in stored[annotations_before:]) == sorted(f"load-{k}" for k in range(CLIENTS))
+        phases["stored"] = time.monotonic() - t0
         # Each browser shows all ten (the others' reached it too).
         for ui in uis:
             wait_for(lambda u=ui: len(u.session.annotate.annotations) == annotations_before + CLIENTS, 20,
@@ -148,7 +152,8 @@ def test_ten_browsers_open_frames_click_the_map_and_annotate_at_once(browser, vi
     p95 = float(np.percentile(opens, 95))
     print(f"\nload: {CLIENTS} browsers connected and showing the map in {connected_s:.1f} s; {len(opens)} frame "
           f"opens: median {np.median(opens):.2f} s, p95 {p95:.2f} s, worst {max(opens):.2f} s; server peak "
-          f"memory {peak[0] / 2**20:.0f} MiB; all in {total_s:.1f} s")
+          f"memory {peak[0] / 2**20:.0f} MiB; all in {total_s:.1f} s (" +
+          ", ".join(f"{k} at {v:.1f} s" for k, v in phases.items()) + ")")
     # No browser stalls: frames open within seconds even in the burst (alone on the machine the test
     # takes 80-90 s, the ten software-rendered pages, not the server, most of it; later in the
     # suite up to 150 s).
