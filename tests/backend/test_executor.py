@@ -65,7 +65,7 @@ def test_two_drives_on_a_local_ray_cluster_match_the_local_run(tmp_path, small_d
             assert main(["--workspace", str(ws), "ingest", "s", version, str(src), "--fps", "0"]) == 0
         # In a process of its own, as a user runs it: Ray's cluster ends with that process.
         cmd = [sys.executable, "-m", "backend.cli", "--workspace", str(ws), "process", "s", "v1", "v2",
-               "--executor", executor, "--ray-cpus", "2"]
+               "--executor", executor, *(["--ray-cpus", "2"] if executor == "ray" else [])]
         t0 = time.perf_counter()
         out = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=Path(__file__).parents[2])
         print(f"\n{executor}: two drives processed in {time.perf_counter() - t0:.1f} s")

@@ -251,9 +251,12 @@ def test_export_simplified_to_a_face_budget(fused_ws, tmp_path):
     gap, _ = cKDTree(vertices(full)).query(vertices(small))
     assert gap.max() < 1e-5  # each kept vertex is one of the map's own (its label and colour with it)
     area = sum(g.area for g in small.geometry.values()) / sum(g.area for g in full.geometry.values())
-    # The surface stays (coarser). Unseeded, the 14-frame map differed with each SfM run, and so
-    # did what the decimation bridges: 0.83, 0.88, 1.05 and 1.38 in four runs; seeded, 1.04.
-    assert 0.9 < area < 1.2
+    # The surface stays (coarser): nearly all of the full map lies close to the simplified one.
+    # (Its area is no measure of that: vertex clustering drops slivers and bridges gaps, and the
+    # ratio went 0.83-1.38 over SfM runs of this 14-frame map, 0.76 with the seeded run of today.)
+    near = _share_near(full, small, 0.02)
+    print(f"\nsimplified to {faces} faces: area ratio {area:.3f}, {near:.1%} of the map within 2 % of its size")
+    assert near > 0.95 and 0.5 < area < 1.5
     sidecar = json.loads(out[-1].read_text())
     assert sidecar["faces"] == faces and sidecar["faces_fused"] > 2000
     with pytest.raises(MapreviewError, match="at least 100 faces"):
@@ -437,3 +440,17 @@ def test_fusion_reads_images_and_labels_in_the_depth_maps_pinhole_image(tmp_path
     brightest = np.unravel_index(np.argmax(frame.color[..., 0]), frame.color.shape[:2])
     assert (brightest[1], brightest[0]) == tuple(at)
     assert frame.labels[at[1], at[0]] == 4 and (frame.labels == 4).sum() <= 4
+
+
+def _share_near(full, small, fraction: float) -> float:
+    """The share of ``full``'s surface (20 000 even samples) within ``fraction`` of its bounding
+    box's diagonal of ``small``'s surface (200 000 samples): what a simplification kept."""
+    import trimesh
+    from scipy.spatial import cKDTree
+
+    a = trimesh.util.concatenate(list(full.geometry.values()))
+    b = trimesh.util.concatenate(list(small.geometry.values()))
+    pa, _ = trimesh.sample.sample_surface_even(a, 20000, seed=0)
+    pb, _ = trimesh.sample.sample_surface_even(b, 200000, seed=0)
+    d, _ = cKDTree(pb).query(pa)
+    return float((d < fraction * np.linalg.norm(a.extents)).mean())

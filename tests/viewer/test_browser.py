@@ -83,13 +83,17 @@ def test_toggling_layers_changes_the_scene(ui):
     for name in ("mesh", "point cloud"):
         ui.checkbox(name).click()
     wait_for(lambda: ui.session.layer_on["mesh"].value, 5, "the mesh back on")
-    # The legend follows the colouring: a scale with its numbers for the confidence.
+    # The legend follows the colouring: a scale with its numbers for the confidence. (The frame
+    # inspector may say "obstacle" too, in a module's verdict: the legend's is one more.)
+    obstacle = ui.page.get_by_text("obstacle", exact=True)
+    with_legend = obstacle.count()
+    assert with_legend >= 1
     ui.choose("Colour by", "confidence")
     wait_for(lambda: ui.page.get_by_text("label confidence", exact=False).count() == 1, 10, "the confidence scale")
     assert ui.page.get_by_text("0.75", exact=True).count() == 1
-    wait_for(lambda: ui.page.get_by_text("obstacle", exact=True).count() == 0, 10, "no label legend")
+    wait_for(lambda: obstacle.count() == with_legend - 1, 10, "no label legend")
     ui.choose("Colour by", "label")
-    wait_for(lambda: ui.page.get_by_text("obstacle", exact=True).count() >= 1, 10, "the label legend back")
+    wait_for(lambda: obstacle.count() == with_legend, 10, "the label legend back")
 
 
 def _view_frustum(ui, idx):
