@@ -10,21 +10,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from drives import link_first_frames  # tests/support/drives.py
 
 from backend.cli import main
 from backend.workers import Executor, current_executor
 from backend.workspace import Workspace
 
 FRAMES = 20
-
-
-def _drive(small_drive: Path, folder: Path, version: str) -> Path:
-    """The first frames of one version of the small demo drive (links) with its intrinsics."""
-    folder.mkdir(parents=True)
-    for name in sorted(p.name for p in (small_drive / version).glob("frame-*.color.png"))[:FRAMES]:
-        (folder / name).symlink_to(small_drive / version / name)
-    (folder / "camera-intrinsics.txt").symlink_to(small_drive / version / "camera-intrinsics.txt")
-    return folder
 
 
 def _outcome(ws: Path) -> dict:
@@ -61,7 +53,7 @@ def test_two_drives_on_a_local_ray_cluster_match_the_local_run(tmp_path, small_d
     for executor in ("local", "ray"):
         ws = tmp_path / executor
         for version in ("v1", "v2"):
-            src = _drive(small_drive, tmp_path / f"{executor}-{version}", version)
+            src = link_first_frames(small_drive, tmp_path / f"{executor}-{version}", FRAMES, version)
             assert main(["--workspace", str(ws), "ingest", "s", version, str(src), "--fps", "0"]) == 0
         # In a process of its own, as a user runs it: Ray's cluster ends with that process.
         cmd = [sys.executable, "-m", "backend.cli", "--workspace", str(ws), "process", "s", "v1", "v2",
@@ -86,7 +78,7 @@ def test_two_drives_on_a_local_ray_cluster_match_the_local_run(tmp_path, small_d
 def test_an_unreachable_ray_cluster_is_one_error_line(tmp_path, small_drive, capsys):
     pytest.importorskip("ray")
     ws = tmp_path / "ws"
-    src = _drive(small_drive, tmp_path / "src", "v1")
+    src = link_first_frames(small_drive, tmp_path / "src", FRAMES)
     assert main(["--workspace", str(ws), "ingest", "s", "v1", str(src), "--fps", "0"]) == 0
     assert main(["--workspace", str(ws), "process", "s", "v1", "--executor", "ray",
                  "--ray-address", "127.0.0.1:9"]) == 2

@@ -13,6 +13,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from drives import link_first_frames  # tests/support/drives.py
 
 from backend.cli import main
 from backend.workspace import Workspace
@@ -184,15 +185,6 @@ def _stderr_lines(proc: subprocess.Popen) -> list[str]:
     return lines
 
 
-def _short_drive(small_drive: Path, folder: Path, n: int) -> Path:
-    """The first ``n`` frames of the small demo drive (links) with its intrinsics."""
-    folder.mkdir()
-    for name in sorted(p.name for p in (small_drive / "v1").glob("frame-*.color.png"))[:n]:
-        (folder / name).symlink_to(small_drive / "v1" / name)
-    (folder / "camera-intrinsics.txt").symlink_to(small_drive / "v1" / "camera-intrinsics.txt")
-    return folder
-
-
 @pytest.mark.slow
 def test_process_killed_at_random_points_of_every_stage_resumes_to_the_same_map(tmp_path, small_drive, capsys):
     """SIGKILL once inside each stage, at a seeded random moment of its duration in an
@@ -202,7 +194,7 @@ def test_process_killed_at_random_points_of_every_stage_resumes_to_the_same_map(
     from backend.export import export_map
     from backend.mapview import load_map_view
 
-    drive = _short_drive(small_drive, tmp_path / "drive", 20)
+    drive = link_first_frames(small_drive, tmp_path / "drive", 20)
     ingest = ["ingest", "s", "v1", str(drive), "--fps", "0"]
     reference = tmp_path / "reference"
     assert main(["--workspace", str(reference), *ingest]) == 0
