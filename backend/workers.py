@@ -119,6 +119,10 @@ class _RayWorker:
     def __init__(self, init: Callable[..., None] | None, args: tuple) -> None:
         _single_threaded(None, init, args)  # Ray ends its workers with the job that started them
 
+    def ready(self) -> bool:
+        """True, once the actor has started (and run its initializer)."""
+        return True
+
     def run(self, fn: Callable[[Any], Any], job: Any) -> Any:
         return _job(fn, job)
 
@@ -171,21 +175,42 @@ def run_task(fn: Callable[..., Any], *args: Any, cpus: int = 2) -> Any:
 
 def _ray_map(fn: Callable[[Any], Any], jobs: list, workers: int, progress: Callable[[int, int], None] | None,
              initializer: Callable[..., None] | None, initargs: tuple) -> Iterator:
-    """:func:`process_map` on Ray: ``workers`` actors (0: one per CPU of the cluster) of one CPU."""
+    """:func:`process_map` on Ray: ``workers`` actors (0: one per CPU of the cluster) of one CPU.
+
+    A job goes only to an actor that has started: actors the cluster has no CPU for yet (the
+    other drive's actors hold them) get none, so two maps at once each finish on the actors
+    they got. (Ray's ActorPool hands jobs to every actor at once, and two drives' maps, each
+    waiting on a job queued at an actor that could not start, waited on each other for ever.)
+    """
     if not jobs:
         return
     ray = _ray()
-    from ray.util import ActorPool
-
     n = min(len(jobs), workers or max(1, int(ray.cluster_resources().get("CPU", 1))))
     actor = ray.remote(num_cpus=1, max_restarts=0)(_RayWorker)
     actors = [actor.remote(initializer, initargs) for _ in range(n)]
+    starting = {a.ready.remote(): a for a in actors}
+    free: list[Any] = []
+    running: dict[Any, tuple[Any, int]] = {}  # a job's result ref -> (its actor, its index)
+    done: dict[int, Any] = {}
+    queued = 0
     try:
-        pool = ActorPool(actors)
-        for i, ref in enumerate(pool.map(lambda a, job: a.run.remote(fn, job), jobs)):
+        for i in range(len(jobs)):
+            while i not in done:
+                while free and queued < len(jobs):
+                    a = free.pop()
+                    running[a.run.remote(fn, jobs[queued])] = (a, queued)
+                    queued += 1
+                (ref,), _ = ray.wait([*running, *starting], num_returns=1)
+                if ref in starting:
+                    ray.get(ref)  # an actor that failed to start raises here
+                    free.append(starting.pop(ref))
+                else:
+                    a, j = running.pop(ref)
+                    done[j] = ray.get(ref)
+                    free.append(a)
             if progress:
                 progress(i + 1, len(jobs))
-            yield ref
+            yield done.pop(i)
     except ray.exceptions.RayError as exc:
         raise _unwrapped(exc) from None
     finally:

@@ -59,7 +59,7 @@ def test_two_drives_on_a_local_ray_cluster_match_the_local_run(tmp_path, small_d
         cmd = [sys.executable, "-m", "backend.cli", "--workspace", str(ws), "process", "s", "v1", "v2",
                "--executor", executor, *(["--ray-cpus", "2"] if executor == "ray" else [])]
         t0 = time.perf_counter()
-        out = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=Path(__file__).parents[2])
+        out = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=Path(__file__).parents[2])
         print(f"\n{executor}: two drives processed in {time.perf_counter() - t0:.1f} s")
         assert out.returncode == 0, out.stderr
         assert "s/v2 compare: with v1:" in out.stdout, out.stdout
@@ -87,3 +87,36 @@ def test_an_unreachable_ray_cluster_is_one_error_line(tmp_path, small_drive, cap
     assert current_executor() == Executor()  # the next command in this process runs here, not on Ray
     with Workspace(ws).store().reader() as con:  # told before any work
         assert con.execute("SELECT stage, status FROM runs ORDER BY run_id").fetchall() == [("ingest", "done")]
+
+
+_STARVED_MAP = """
+import time
+import ray
+from backend.workers import Executor, process_map, use_executor
+
+use_executor(Executor("ray", cpus=2))
+
+@ray.remote(num_cpus=1)
+class Holder:  # another drive's actor, holding one of the two CPUs
+    def ready(self):
+        return True
+
+holder = Holder.remote()
+ray.get(holder.ready.remote())
+t0 = time.perf_counter()
+print(list(process_map(abs, [-3, -1, -4, -1, -5], progress=lambda d, n: print(f"{d}/{n}", end=" "))))
+print(f"{time.perf_counter() - t0:.1f} s")
+"""
+
+
+@pytest.mark.slow
+def test_a_map_finishes_on_the_actors_the_cluster_can_start(tmp_path):
+    """Two drives' maps on a 2-CPU cluster each got one of their two actors; jobs handed to the
+    actors that could not start waited for ever (the CI run of stop 35)."""
+    pytest.importorskip("ray")
+    out = subprocess.run([sys.executable, "-c", _STARVED_MAP], capture_output=True, text=True, timeout=120,
+                         cwd=Path(__file__).parents[2])
+    assert out.returncode == 0, out.stderr
+    lines = out.stdout.splitlines()
+    assert lines[0] == "1/5 2/5 3/5 4/5 5/5 [3, 1, 4, 1, 5]", out.stdout
+    print(lines[-1])
