@@ -20,7 +20,7 @@ A's changed points are *removed* surface, B's are *added* surface.
 
 **Change objects** (:func:`change_objects`): the changed points between ``min_height_m`` and
 ``max_height_m`` above the floor are clustered (DBSCAN, ``cluster_eps_m``), clusters whose
-footprints lie within ``merge_gap_m`` are united (the parts of one object), and small ones go
+points come within ``merge_gap_m`` of one another seen from above are united (the parts of one object), and small ones go
 (too few points, too thin, or changed over too little of the whole object). A removed and an
 added object of the same label within ``max_move_m`` pair up as one *moved* object when a
 same-object test says so (their images, :mod:`reconstruction.appearance`; surest pairs
@@ -279,8 +279,10 @@ def _whole(states: SurfaceStates, members: np.ndarray, cfg: ChangeConfig) -> np.
 
 
 def _merge_parts(parts: list[np.ndarray], xyz: np.ndarray, gap_m: float) -> list[np.ndarray]:
-    """Unite clusters whose footprints (boxes in the floor plane) are within ``gap_m``: the parts
-    of one object (a chair's legs, seen apart where the views between them are missing)."""
+    """Unite clusters whose points come within ``gap_m`` of each other in the floor plane: the
+    parts of one object (a chair's legs, seen apart where the views between them are missing).
+    (Point to point: the boxes of two objects side by side on a diagonal overlap.)"""
+    trees = [cKDTree(xyz[m, :2]) for m in parts]
     boxes = [(xyz[m, :2].min(axis=0), xyz[m, :2].max(axis=0)) for m in parts]
     owner = list(range(len(parts)))
 
@@ -291,8 +293,9 @@ def _merge_parts(parts: list[np.ndarray], xyz: np.ndarray, gap_m: float) -> list
 
     for i in range(len(parts)):
         for j in range(i + 1, len(parts)):
-            gap = np.maximum(boxes[i][0] - boxes[j][1], boxes[j][0] - boxes[i][1]).max()
-            if gap < gap_m:
+            if np.maximum(boxes[i][0] - boxes[j][1], boxes[j][0] - boxes[i][1]).max() >= gap_m:
+                continue  # their boxes are already farther apart
+            if np.isfinite(trees[j].query(xyz[parts[i], :2], distance_upper_bound=gap_m)[0]).any():
                 owner[root(j)] = root(i)
     groups: dict[int, list[np.ndarray]] = {}
     for i, m in enumerate(parts):

@@ -17,6 +17,7 @@ from reconstruction.changes import (
     ChangeConfig,
     ChangeObject,
     DepthView,
+    _merge_parts,
     _pair_moves,
     analyse,
     change_objects,
@@ -226,3 +227,17 @@ def test_moves_pair_objects_alike_in_shape_and_look_and_not_others():
     assert sorted(o.kind for o in said) == ["moved", "moved"]
     # Beyond max_move_m nothing pairs.
     assert not [o for o in _pair_moves(removed, added, ChangeConfig(max_move_m=1.0)) if o.kind == "moved"]
+
+
+def test_parts_unite_when_their_points_come_near_not_their_boxes():
+    """Two long objects side by side on a diagonal: their boxes overlap, their points stay 0.42 m
+    apart (two objects); a chair's two legs 0.2 m apart are one."""
+    t = np.linspace(0.0, 1.5, 40)
+    diagonal = np.c_[t, t, np.full_like(t, 0.5)]
+    beside = diagonal + [0.6, 0.0, 0.0]  # 0.6 m on in x: 0.42 m from the first across the diagonal
+    legs = np.array([[5.0, 0.0, 0.2], [5.0, 0.0, 0.4]]), np.array([[5.2, 0.0, 0.2], [5.2, 0.0, 0.4]])
+    xyz = np.vstack([diagonal, beside, *legs])
+    parts = [np.arange(40), np.arange(40, 80), np.arange(80, 82), np.arange(82, 84)]
+    merged = sorted(sorted(m.tolist()) for m in _merge_parts(parts, xyz, 0.3))
+    assert merged == [list(range(40)), list(range(40, 80)), list(range(80, 84))]
+    assert len(_merge_parts(parts, xyz, 0.45)) == 2  # within 0.45 m the diagonal pair is one too
