@@ -444,8 +444,8 @@ def test_two_browsers_editing_one_annotation_the_later_is_told_and_shown_the_oth
         u.choose("Annotation", name)
         wait_for(lambda u=u: u.session.annotate.pick.value == name, 5, "the annotation picked")
         u.button("edit").click()
-        wait_for(lambda u=u: u.session.annotate.editing is not None, 5, "the edit")
-        assert "editing “shelf gap”" in u.session.annotate.progress.content  # (a reshape says "reshaping")
+        # (the edit is set before its notice is written: wait for the notice; a reshape says "reshaping")
+        wait_for(lambda u=u: "editing “shelf gap”" in u.session.annotate.progress.content, 5, "the edit's notice")
     first.fill("Note", "the gap is 1.5 m: enough for the robot")
     wait_for(lambda: first.session.annotate.note.value.startswith("the gap is 1.5 m"), 5, "the first note")
     first.page.keyboard.press("Escape")  # the Tab after the note opened the Status list
