@@ -266,6 +266,14 @@ class StructureConfig:
     walls: WallConfig | None = WallConfig(tolerance_m=0.03, min_height_m=0.03, max_height_m=100.0, min_top_m=1.2,
                                           lines=24, hypotheses=1000)
     rule_confidence: float = 0.6  #: confidence of a label given by these rules alone
+    #: The rules read each vertex's normal from the surface around it: a plane fitted to at most
+    #: ``normal_neighbours`` points within ``normal_radius_m`` of the mesh thinned to
+    #: ``normal_voxel_m`` voxels; not the mesh's own vertex normal, which follows stereo's bumps
+    #: (on the demo's walls many vertices faced well up or down and failed the sideways test).
+    #: None: the mesh's normals.
+    normal_radius_m: float | None = 0.12
+    normal_voxel_m: float = 0.04
+    normal_neighbours: int = 30
 
 
 def in_units(cfg, units_per_m: float):
@@ -297,10 +305,13 @@ def refine_labels(positions: np.ndarray, normals: np.ndarray, fused: LabelFusion
     label's share of the frames' votes, at least ``rule_confidence`` where a rule gave the label.
 
     Args:
-        positions: (N, 3), normals: (N, 3) world frame.
+        positions: (N, 3), normals: (N, 3) world frame (the mesh's; smoothed here, see
+            ``normal_radius_m``).
     """
     labels = fused.labels.copy()
     by_rule = np.zeros(len(labels), bool)
+    if cfg.normal_radius_m is not None:
+        normals = surface_normals(positions, normals, cfg.normal_voxel_m, cfg.normal_radius_m, cfg.normal_neighbours)
     nz = normals[:, 2]
     z = positions[:, 2]
     # Within the band of the floor plane (sideways-facing there only where it is a wall's foot),
@@ -342,6 +353,26 @@ def refine_labels(positions: np.ndarray, normals: np.ndarray, fused: LabelFusion
     share = _vote_share(fused, labels)
     confidence = np.where(by_rule, np.maximum(share, cfg.rule_confidence), share).astype(np.float32)
     return LabelFusion(labels, confidence, fused.frame_ptr, fused.frame_idx, fused.votes)
+
+
+def surface_normals(positions: np.ndarray, normals: np.ndarray, voxel: float, radius: float,
+                    neighbours: int) -> np.ndarray:
+    """(N, 3) unit normals of the surface around each of the (N, 3) ``positions``: the planes
+    fitted to the points within ``radius`` (at most ``neighbours``) of the positions thinned to
+    ``voxel`` cubes, each position taking its nearest thinned point's; turned to the side of the
+    given (N, 3) ``normals`` (a plane has no side of its own; a ceiling faces down)."""
+    if not len(positions):
+        return normals
+    import open3d as o3d
+    from scipy.spatial import cKDTree
+
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(positions, np.float64)))
+    thin = cloud.voxel_down_sample(voxel)
+    thin.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=neighbours))
+    _, nearest = cKDTree(np.asarray(thin.points)).query(positions, workers=-1)
+    fitted = np.asarray(thin.normals, np.float32)[nearest]
+    fitted[np.einsum("ij,ij->i", fitted, np.asarray(normals, np.float32)) < 0] *= -1
+    return fitted
 
 
 def _vote_share(fused: LabelFusion, labels: np.ndarray) -> np.ndarray:

@@ -170,7 +170,11 @@ def test_a_desk_under_a_noisy_ceiling_is_no_wall():
     normals[::3] = (1, 0, 0)
     parts.append((ceiling, normals))
     floor, wall, desk, ceil = _refined(parts)
-    assert np.all(floor == Label.FLOOR) and np.mean(wall == Label.WALL) > 0.98
+    # The wall, but where it meets the floor and the ceiling: there the surface around a point
+    # bends (the rules' normals come from 12 cm around it).
+    height = parts[1][0][:, 2]
+    assert np.all(floor == Label.FLOOR) and np.all(wall[(height > 0.1) & (height < 2.7)] == Label.WALL)
+    assert np.mean(wall == Label.WALL) > 0.95
     assert np.all(desk == Label.OBSTACLE)  # the ceiling's sideways patches above it reach 2.8 m
     assert not np.any(ceil[::3][(ceiling[::3, 1] < 2.8)] == Label.WALL)
 
@@ -187,3 +191,20 @@ def test_a_long_wall_seen_only_low_is_a_wall_and_boxes_stay_obstacles():
     without = _refined(parts, StructureConfig(walls=None))[1]
     assert np.mean(without == Label.WALL) < 0.02  # the height rule alone: "obstacle"
 
+
+
+def test_a_bumpy_wall_is_a_wall_by_the_surface_around_each_point():
+    """A fused wall's vertex normals follow stereo's bumps: here each faces up to 60 degrees up
+    or down at random. The rules read the normal of the surface around each vertex, and the wall
+    is a wall; by the vertex normals alone most of it is not."""
+    rng = np.random.default_rng(3)
+    floor = _grid((0, 4), (0, 2), (0, 0), (0, 0, 1))
+    wall, _ = _grid((0, 4), (2, 2), (0.04, 1.3), (0, -1, 0))
+    wall[:, 1] += rng.normal(0.0, 0.005, len(wall))  # 5 mm of noise off the plane
+    tilt = rng.uniform(-np.radians(60), np.radians(60), len(wall))
+    bumpy = np.c_[np.zeros(len(wall)), -np.cos(tilt), np.sin(tilt)]
+    box = _grid((1.0, 1.6), (1, 1), (0.04, 0.6), (0, -1, 0))
+    _, labels, box_labels = _refined([floor, (wall, bumpy), box])
+    assert np.mean(labels == Label.WALL) > 0.98 and np.all(box_labels == Label.OBSTACLE)
+    raw = _refined([floor, (wall, bumpy), box], StructureConfig(normal_radius_m=None))[1]
+    assert np.mean(raw == Label.WALL) < 0.5
