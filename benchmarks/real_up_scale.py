@@ -12,7 +12,12 @@ no options, unless the version is processed already. Then, with the sequence's p
 - ``labels``: the map's label shares, and ``floor_above_10cm``: the share of the map's floor
   vertices that lie more than 10 cm above the true floor (a table, a cabinet top), our map put
   in the ground truth's frame by the cameras' Sim(3); the true floor is the densest 2 cm level
-  of the lowest quarter of the sequence's depth points along gravity.
+  of the lowest quarter of the sequence's depth points along gravity;
+- ``floor_within_3cm``: the share of the floor vertices within 3 cm of the true floor, and
+  ``wall_within_20deg``: the share of the wall vertices whose normal lies within 20 degrees of
+  horizontal, by the mesh's own vertex normals (``mesh``) and by the surface around each vertex
+  (``surface``: the normals the label rules read, :func:`reconstruction.fusion.surface_normals`),
+  in metres of the ground truth (issue 24's map-label figures for 7-Scenes).
 
 Prints one JSON object.
 
@@ -37,6 +42,7 @@ from backend.evaluate import read_sequence  # noqa: E402
 from backend.plyio import read_ply  # noqa: E402
 from backend.workspace import Workspace  # noqa: E402
 from perception.labels import Label  # noqa: E402
+from reconstruction.fusion import StructureConfig, surface_normals  # noqa: E402
 from reconstruction.pose_metrics import camera_alignment  # noqa: E402
 
 
@@ -94,6 +100,13 @@ def main() -> None:
     s, R, t = camera_alignment(cams, seq.world_from_cam[order])
     height = (s * mesh.xyz.astype(np.float64) @ R.T + t) @ -seq.gravity - _true_floor(seq)
     floor = mesh.labels == Label.FLOOR
+    wall = mesh.labels == Label.WALL
+    xyz_gt = s * mesh.xyz.astype(np.float64) @ R.T + t
+    structure = StructureConfig()
+    normals = {"mesh": mesh.normals.astype(np.float64) @ R.T,
+               "surface": surface_normals(xyz_gt, mesh.normals.astype(np.float64) @ R.T, structure.normal_voxel_m,
+                                          structure.normal_radius_m, structure.normal_neighbours)}
+    horizontal = {k: np.degrees(np.arcsin(np.clip(np.abs(n[wall] @ seq.gravity), 0, 1))) <= 20 for k, n in normals.items()}
     shares = {Label(int(k)).name.lower(): round(float(n) / len(mesh.labels), 4)
               for k, n in zip(*np.unique(mesh.labels, return_counts=True))}
     print(json.dumps({
@@ -106,6 +119,8 @@ def main() -> None:
         "warnings": warnings, "labels": shares,
         "floor_above_10cm": float(np.mean(height[floor] > 0.10)) if floor.any() else None,
         "true_above_10cm_labelled_floor": float(np.mean(floor[height > 0.10])) if (height > 0.10).any() else None,
+        "floor_within_3cm": float(np.mean(np.abs(height[floor]) <= 0.03)) if floor.any() else None,
+        "wall_within_20deg": {k: float(np.mean(v)) if wall.any() else None for k, v in horizontal.items()},
     }, indent=2))
 
 
