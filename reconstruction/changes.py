@@ -20,12 +20,12 @@ A's changed points are *removed* surface, B's are *added* surface.
 
 **Change objects** (:func:`change_objects`): the changed points between ``min_height_m`` and
 ``max_height_m`` above the floor are clustered (DBSCAN, ``cluster_eps_m``), clusters whose
-points come within ``merge_gap_m`` of one another seen from above are united (the parts of one object), and small ones go
-(too few points, too thin, or changed over too little of the whole object). A removed and an
-added object of the same label within ``max_move_m`` pair up as one *moved* object when a
-same-object test says so (their images, :mod:`reconstruction.appearance`; surest pairs
-first), or else when their shapes and looks are alike (:func:`similarity`: height profile and
-chroma; most alike first).
+points come within ``merge_gap_m`` of one another seen from above are united (the parts of one
+object), and small ones go (too few points, too thin, or changed over too little of the whole
+object). A removed and an added object of the same label within ``max_move_m`` pair up as
+one *moved* object when a same-object test says so (their images,
+:mod:`reconstruction.appearance`; surest pairs first), or else when their shapes and looks are
+alike (:func:`similarity`: height profile and chroma; most alike first).
 """
 
 from __future__ import annotations
