@@ -8,8 +8,9 @@ objects standing on the floor.
   (:func:`perception.walls.wall_stretches`): its two ends, the side it was seen from, and the
   height it was seen to (a low camera rarely sees a wall's top); its thickness is nominal,
   behind the face that was seen.
-- **Surface**: each connected piece of the obstacle-labelled mesh (what stands on the floor)
-  with its own triangles, and the rest of the map ("other": ceiling, clutter) as one surface.
+- **Surface**: each connected piece of the obstacle-labelled mesh that stands on the floor,
+  with its own triangles, and the rest of the map ("other": ceiling, clutter, obstacle-labelled
+  pieces that float) as one surface.
 
 Every element has a ``key`` ("slab-0", "wall-3", "obstacle-12", "other-0") that is the same for
 the same map: the elements are found seeded and in an order fixed by the map itself. World
@@ -65,7 +66,10 @@ class ElementConfig:
     #: there (a corner: the RANSAC gives the corner's points to one of them).
     join_m: float = 0.3
     min_surface_faces: int = 100  #: an obstacle has at least this many triangles ...
-    min_surface_size_m: float = 0.1  #: ... and is at least this large across
+    min_surface_size_m: float = 0.1  #: ... and is at least this large across ...
+    #: ... and stands on the floor, its lowest point at most this high; a piece that floats (a
+    #: patch of a wall that the label rules left "obstacle", a shelf on a wall) is "other".
+    max_base_m: float = 0.3
     join_gap_m: float = 0.05  #: parts of an object this near each other are one object
     #: Walls this close (degrees) to square with the site's main direction (the length-weighted
     #: direction, modulo 90 degrees, of the walls square with the longest) are turned square about
@@ -146,8 +150,8 @@ def map_elements(mesh: PlyMap, cfg: ElementConfig = ElementConfig()) -> MapEleme
     flab = face_labels(mesh) if len(faces) else np.zeros(0, np.int64)
     slabs = _slabs(mesh, cfg)
     walls, unplaced = _walls(mesh, cfg)
-    obstacles, dropped = _surfaces(mesh, faces[flab == Label.OBSTACLE], "obstacle", Label.OBSTACLE, cfg)
-    rest = faces[(flab != Label.OBSTACLE) & (flab != Label.FLOOR) & (flab != Label.WALL)]
+    obstacles, dropped, floating = _surfaces(mesh, faces[flab == Label.OBSTACLE], "obstacle", Label.OBSTACLE, cfg)
+    rest = np.vstack([faces[(flab != Label.OBSTACLE) & (flab != Label.FLOOR) & (flab != Label.WALL)], floating])
     other = [_surface(mesh, rest, "other-0", Label.OTHER)] if len(rest) else []
     return MapElements(slabs, walls, obstacles, other, unplaced, dropped)
 
@@ -311,12 +315,14 @@ def _joined(walls: list[Wall], cfg: ElementConfig) -> list[Wall]:
 
 
 def _surfaces(mesh: PlyMap, faces: np.ndarray, kind: str, label: Label, cfg: ElementConfig
-              ) -> tuple[list[Surface], int]:
-    """The pieces of ``faces`` large enough to be elements: triangles whose vertices lie within
-    ``join_gap_m`` of each other (26-connected cells of that size) are one piece, so a chair's
-    seat and its legs, which a fused mesh leaves apart, are one object."""
+              ) -> tuple[list[Surface], int, np.ndarray]:
+    """The pieces of ``faces`` large enough to be elements and standing on the floor; the number
+    of faces in pieces too small; the (K, 3) faces of the pieces that float (``max_base_m``).
+    Triangles whose vertices lie within ``join_gap_m`` of each other (26-connected cells of that
+    size) are one piece, so a chair's seat and its legs, which a fused mesh leaves apart, are one
+    object."""
     if not len(faces):
-        return [], 0
+        return [], 0, np.zeros((0, 3), np.int64)
     from scipy import ndimage
 
     used, inverse = np.unique(faces, return_inverse=True)
@@ -330,17 +336,19 @@ def _surfaces(mesh: PlyMap, faces: np.ndarray, kind: str, label: Label, cfg: Ele
     face_comp = comp[local[:, 0]]
     order = np.argsort(face_comp, kind="stable")
     bounds = np.flatnonzero(np.diff(face_comp[order])) + 1
-    pieces, dropped = [], 0
+    pieces, dropped, floating = [], 0, [np.zeros((0, 3), np.int64)]
     for group in np.split(order, bounds):
         piece = faces[group]
         xyz = mesh.xyz[np.unique(piece)]
         if len(piece) < cfg.min_surface_faces or np.ptp(xyz, axis=0).max() < cfg.min_surface_size_m:
             dropped += len(piece)
-            continue
-        pieces.append(piece)
+        elif xyz[:, 2].min() > cfg.max_base_m:
+            floating.append(piece)
+        else:
+            pieces.append(piece)
     # the largest first; ties by position: the same map gives the same keys
     pieces.sort(key=lambda p: (-len(p), tuple(np.round(mesh.xyz[p[:, 0]].min(axis=0), 3))))
-    return [_surface(mesh, p, f"{kind}-{i}", label) for i, p in enumerate(pieces)], dropped
+    return [_surface(mesh, p, f"{kind}-{i}", label) for i, p in enumerate(pieces)], dropped, np.vstack(floating)
 
 
 def _surface(mesh: PlyMap, faces: np.ndarray, key: str, label: Label) -> Surface:
