@@ -10,7 +10,7 @@ objects standing on the floor.
   behind the face that was seen.
 - **Surface**: each connected piece of the obstacle-labelled mesh that stands on the floor,
   with its own triangles, and the rest of the map ("other": ceiling, clutter, obstacle-labelled
-  pieces that float) as one surface.
+  pieces that float or hardly rise) as one surface.
 
 Every element has a ``key`` ("slab-0", "wall-3", "obstacle-12", "other-0") that is the same for
 the same map: the elements are found seeded and in an order fixed by the map itself. World
@@ -68,8 +68,11 @@ class ElementConfig:
     min_surface_faces: int = 100  #: an obstacle has at least this many triangles ...
     min_surface_size_m: float = 0.1  #: ... and is at least this large across ...
     #: ... and stands on the floor, its lowest point at most this high; a piece that floats (a
-    #: patch of a wall that the label rules left "obstacle", a shelf on a wall) is "other".
+    #: patch of a wall that the label rules left "obstacle", a shelf on a wall) is "other" ...
     max_base_m: float = 0.3
+    #: ... as is one that rises no higher than this (the smear of a wall's foot, where stereo
+    #: blurs the corner between the floor and the wall).
+    min_top_m: float = 0.2
     join_gap_m: float = 0.05  #: parts of an object this near each other are one object
     #: Walls this close (degrees) to square with the site's main direction (the length-weighted
     #: direction, modulo 90 degrees, of the walls square with the longest) are turned square about
@@ -317,7 +320,8 @@ def _joined(walls: list[Wall], cfg: ElementConfig) -> list[Wall]:
 def _surfaces(mesh: PlyMap, faces: np.ndarray, kind: str, label: Label, cfg: ElementConfig
               ) -> tuple[list[Surface], int, np.ndarray]:
     """The pieces of ``faces`` large enough to be elements and standing on the floor; the number
-    of faces in pieces too small; the (K, 3) faces of the pieces that float (``max_base_m``).
+    of faces in pieces too small; the (K, 3) faces of the pieces that float or lie flat on the
+    floor (``max_base_m``, ``min_top_m``).
     Triangles whose vertices lie within ``join_gap_m`` of each other (26-connected cells of that
     size) are one piece, so a chair's seat and its legs, which a fused mesh leaves apart, are one
     object."""
@@ -342,7 +346,7 @@ def _surfaces(mesh: PlyMap, faces: np.ndarray, kind: str, label: Label, cfg: Ele
         xyz = mesh.xyz[np.unique(piece)]
         if len(piece) < cfg.min_surface_faces or np.ptp(xyz, axis=0).max() < cfg.min_surface_size_m:
             dropped += len(piece)
-        elif xyz[:, 2].min() > cfg.max_base_m:
+        elif xyz[:, 2].min() > cfg.max_base_m or xyz[:, 2].max() < cfg.min_top_m:
             floating.append(piece)
         else:
             pieces.append(piece)

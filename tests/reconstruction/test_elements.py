@@ -131,14 +131,16 @@ def test_walls_nearly_square_with_the_site_are_turned_square_and_others_kept():
 
 def test_an_obstacle_patch_that_floats_is_no_object_and_keeps_its_triangles(room):
     """A patch of a wall that the label rules left "obstacle" (0.3 m square, 1 m up on the wall at
-    y = 0) is part of "other", not an object; the box standing on the floor stays the one object."""
+    y = 0) and the foot of the wall at x = 4 (up to 15 cm: stereo's smear of the corner) are part
+    of "other", not objects; the box standing on the floor stays the one object."""
     on_wall = (room.xyz[:, 1] < 0.02) & (np.abs(room.xyz[:, 0] - 1.0) < 0.15) & (np.abs(room.xyz[:, 2] - 1.15) < 0.15)
+    foot = (room.xyz[:, 0] > 3.98) & (room.xyz[:, 2] > 0.02) & (room.xyz[:, 2] < 0.15)
     labels = room.labels.copy()
-    labels[on_wall] = Label.OBSTACLE
+    labels[on_wall | foot] = Label.OBSTACLE
     patched = PlyMap(room.xyz, room.rgb, room.normals, labels, room.confidence, room.faces)
     before, after = map_elements(room), map_elements(patched)
     assert [o.key for o in after.obstacles] == ["obstacle-0"] and len(after.obstacles[0].faces) == 12 * 4 ** 4
     gained = len(after.other[0].faces) - len(before.other[0].faces)
     assert gained > 100  # the patch's triangles, in "other"
-    floats = map_elements(patched, ElementConfig(max_base_m=2.0))
-    assert len(floats.obstacles) == 2  # without the rule the patch was an object of its own
+    assert len(map_elements(patched, ElementConfig(max_base_m=2.0)).obstacles) == 2  # the patch, as an object
+    assert len(map_elements(patched, ElementConfig(min_top_m=0.0)).obstacles) == 2  # the foot, as an object
