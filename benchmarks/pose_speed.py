@@ -4,9 +4,9 @@
         [--against exhaustive|colmap-ba] [--json PATH]
 
 For each sequence and frame count N, the sequence is subsampled to N frames spread over it
-(stride = len // N; ``--first``: its first N frames) and posed twice (its known intrinsics, incremental mapping, scale from the
-demo drive's camera height where it has one): with the pose stage's settings and with
-``--against``:
+(stride = len // N; ``--first``: its first N frames) and posed twice (its known intrinsics,
+incremental mapping, scale from the demo drive's camera height where it has one): with the pose
+stage's settings and with ``--against``:
 
 - ``exhaustive`` (default): pycolmap's exhaustive matching instead of ours (sequential +
   loop-closure pairs);

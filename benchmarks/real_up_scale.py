@@ -98,14 +98,15 @@ def main() -> None:
 
     mesh = read_ply(ws.version_dir(args.site, args.version) / mesh_path)
     s, R, t = camera_alignment(cams, seq.world_from_cam[order])
-    height = (s * mesh.xyz.astype(np.float64) @ R.T + t) @ -seq.gravity - _true_floor(seq)
+    xyz_gt = s * mesh.xyz.astype(np.float64) @ R.T + t
+    height = xyz_gt @ -seq.gravity - _true_floor(seq)
     floor = mesh.labels == Label.FLOOR
     wall = mesh.labels == Label.WALL
-    xyz_gt = s * mesh.xyz.astype(np.float64) @ R.T + t
     structure = StructureConfig()
-    normals = {"mesh": mesh.normals.astype(np.float64) @ R.T,
-               "surface": surface_normals(xyz_gt, mesh.normals.astype(np.float64) @ R.T, structure.normal_voxel_m,
-                                          structure.normal_radius_m, structure.normal_neighbours)}
+    mesh_normals = mesh.normals.astype(np.float64) @ R.T
+    normals = {"mesh": mesh_normals,
+               "surface": surface_normals(xyz_gt, mesh_normals, structure.normal_voxel_m, structure.normal_radius_m,
+                                          structure.normal_neighbours)}
     horizontal = {k: np.degrees(np.arcsin(np.clip(np.abs(n[wall] @ seq.gravity), 0, 1))) <= 20 for k, n in normals.items()}
     shares = {Label(int(k)).name.lower(): round(float(n) / len(mesh.labels), 4)
               for k, n in zip(*np.unique(mesh.labels, return_counts=True))}
