@@ -1,12 +1,13 @@
 """Speed and accuracy of the pose stage against pycolmap's own settings, same machine, same run.
 
     .venv/bin/python benchmarks/pose_speed.py SEQUENCE_DIR... [--frames 50 200] [--first]
-        [--against exhaustive|colmap-ba] [--json PATH]
+        [--against exhaustive|colmap-ba] [--self-calibrate] [--json PATH]
 
 For each sequence and frame count N, the sequence is subsampled to N frames spread over it
 (stride = len // N; ``--first``: its first N frames) and posed twice (its known intrinsics,
 incremental mapping, scale from the demo drive's camera height where it has one): with the pose
-stage's settings and with ``--against``:
+stage's settings and with ``--against`` (``--self-calibrate``: intrinsics estimated, as ``process``
+does for a camera of unknown intrinsics):
 
 - ``exhaustive`` (default): pycolmap's exhaustive matching instead of ours (sequential +
   loop-closure pairs);
@@ -37,6 +38,7 @@ def main() -> None:
     parser.add_argument("--frames", type=int, nargs="+", default=[50, 200])
     parser.add_argument("--first", action="store_true", help="the first N frames, not N spread over the sequence")
     parser.add_argument("--against", choices=("exhaustive", "colmap-ba"), default="exhaustive")
+    parser.add_argument("--self-calibrate", action="store_true", help="estimate the intrinsics, as process does")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
     ours = PoseConfig()
@@ -53,8 +55,8 @@ def main() -> None:
         for n in args.frames:
             stride = 1 if args.first else max(1, total // n)
             for name, cfg in (other, ("mapreview", ours)):
-                r = eval_poses(seq, cfg, stride=stride, limit=n)
-                rows.append({"sequence": str(seq), "frames": r["frames"], "setting": name,
+                r = eval_poses(seq, cfg, stride=stride, limit=n, self_calibrate=args.self_calibrate)
+                rows.append({"sequence": str(seq), "frames": r["frames"], "setting": name, "self_calibrated": args.self_calibrate,
                              "seconds_per_frame": r["seconds_per_frame"],
                              "registered_fraction": r["registered_fraction"], "ate_rmse_m": r["ate_rmse_m"],
                              "timings": r["timings"], "pairs": r["pairs"]})

@@ -12,8 +12,10 @@ up is the edges' vertical, else the cameras' up, and the alignment says so.
 **Scale** comes, in this order of preference, from a user factor, from the known camera height
 above the floor (a robot's mount), or from the robot's speed and the frame timestamps; each gives
 an uncertainty (relative standard error of the estimate). The camera-height rule needs a robot:
-cameras whose height over the floor and angle to up stay steady. A hand-held camera's do not,
-and its map is then left unscaled (SfM units) rather than scaled by a height it never had.
+cameras whose height over the floor and angle to up stay steady, and that travel where they look
+(a wheeled base moves along its heading and the camera is fixed to it: :func:`heading_spread`).
+A hand-held camera can be held steady in height and pitch, but it looks where its holder pleases;
+its map is then left unscaled (SfM units) rather than scaled by a height it never had.
 
 The world's x axis is the first camera's viewing direction on the floor, its origin that
 camera's foot. :meth:`Alignment.warnings` words what a user must know (an up or a scale that
@@ -58,6 +60,11 @@ class AlignConfig:
     #: ... and a spread (1.4826 MAD) of their angles to up at most this, in degrees: a robot's
     #: mount rocks a fraction of a degree, a hand-held camera's pitch wanders by several.
     max_tilt_spread_deg: float = 2.0
+    #: ... and a spread of the angle between their view and their direction of travel (on the
+    #: floor, :func:`heading_spread`) at most this, in degrees: a wheeled robot travels along its
+    #: heading (its turns and a camera's wobble spread that by a few degrees), a hand-held camera
+    #: sweeps across the scene as it moves.
+    max_heading_spread_deg: float = 15.0
     vertical: VerticalConfig = field(default_factory=VerticalConfig)
     #: RANSAC inlier distance, as a fraction of the median camera-to-point distance.
     plane_threshold: float = 0.01
@@ -90,6 +97,9 @@ class Alignment:
     #: up (1.4826 MAD, degrees); None without a floor.
     height_spread: float | None = None
     tilt_spread_deg: float | None = None
+    #: Spread of the angle between the cameras' view and their travel (:func:`heading_spread`);
+    #: None when the drive has too few steps to tell.
+    heading_spread_deg: float | None = None
     #: Why a camera height given was not used for scale (None: used, or none given).
     scale_rejected: str | None = None
 
@@ -166,6 +176,41 @@ def camera_up(cam_from_world: np.ndarray, min_spread: float = 0.05) -> np.ndarra
         up = minus_y - (minus_y @ main) * main
     up = up / np.linalg.norm(up)
     return up if up @ minus_y > 0 else -up
+
+
+def heading_spread(cam_from_world: np.ndarray, up: np.ndarray, min_steps: int = 5) -> float | None:
+    """How far the cameras' view strays from their direction of travel, on the floor plane.
+
+    A wheeled robot moves along its heading and its camera is fixed to it, so the angle between
+    the camera's viewing direction and its step (both projected on the plane normal to ``up``)
+    stays at the mount's yaw whatever the path; a hand-held camera looks where its holder
+    pleases. Steps shorter than half the median are left out: a robot turning on the spot moves
+    its camera sideways, a short way. The viewing direction of a step is the mean of its two
+    cameras' (the heading half-way along an arc).
+
+    Args:
+        cam_from_world: (N, 3, 4) cameras in drive order (any frame and scale).
+        up: (3,) up in that frame.
+    Returns:
+        1.4826 times the median absolute deviation, in degrees, of that angle from its circular
+        mean; None with fewer than ``min_steps`` steps kept.
+    """
+    up = up / np.linalg.norm(up)
+
+    def flat(v: np.ndarray) -> np.ndarray:
+        return v - np.outer(v @ up, up)
+
+    steps = flat(np.diff(camera_centers(cam_from_world), axis=0))
+    view = flat(cam_from_world[:-1, 2, :3] + cam_from_world[1:, 2, :3])
+    length = np.linalg.norm(steps, axis=1)
+    keep = (length > 0) & (length >= 0.5 * np.median(length)) & (np.linalg.norm(view, axis=1) > 1e-9)
+    if keep.sum() < min_steps:
+        return None
+    s, v = steps[keep], view[keep]
+    angle = np.arctan2(np.cross(v, s) @ up, np.sum(v * s, axis=1))
+    offset = np.angle(np.exp(1j * angle).mean())
+    deviation = np.angle(np.exp(1j * (angle - offset)))
+    return float(np.degrees(1.4826 * np.median(np.abs(deviation))))
 
 
 def _fit_plane(points: np.ndarray) -> tuple[np.ndarray, float]:
@@ -279,16 +324,20 @@ def align(cam_from_world: np.ndarray, points: np.ndarray, timestamps: np.ndarray
         height_spread = 1.4826 * float(np.median(np.abs(heights - height_sfm))) / height_sfm
         tilt = np.degrees(np.arccos(np.clip(-cam_from_world[:, 1, :3] @ n, -1.0, 1.0)))
         tilt_spread = 1.4826 * float(np.median(np.abs(tilt - np.median(tilt))))
+    heading = heading_spread(cam_from_world, n)
 
     scale, source, unc, scale_rejected = 1.0, "none", None, None
     if cfg.camera_height_m is not None and cfg.scale_factor is None:
         if heights is None or height_sfm <= 0:
             scale_rejected = "no floor plane to measure it from"
-        elif (height_spread > cfg.max_height_spread or tilt_spread > cfg.max_tilt_spread_deg) \
-                and not cfg.camera_height_given:
-            scale_rejected = (f"the cameras' height over the floor varies by {height_spread:.1%} and their angle to up "
-                              f"by {tilt_spread:.1f} degrees (a robot's mount: at most {cfg.max_height_spread:.0%} and "
-                              f"{cfg.max_tilt_spread_deg:g}): a hand-held camera?")
+        elif (height_spread > cfg.max_height_spread or tilt_spread > cfg.max_tilt_spread_deg
+              or (heading is not None and heading > cfg.max_heading_spread_deg)) and not cfg.camera_height_given:
+            travel = (f" and their view's angle to their direction of travel by {heading:.0f} degrees"
+                      if heading is not None else "")
+            scale_rejected = (f"the cameras' height over the floor varies by {height_spread:.1%}, their angle to up "
+                              f"by {tilt_spread:.1f} degrees{travel} (on a robot's mount at most "
+                              f"{cfg.max_height_spread:.0%}, {cfg.max_tilt_spread_deg:g} and "
+                              f"{cfg.max_heading_spread_deg:g} degrees): a hand-held camera?")
     if cfg.scale_factor is not None:
         scale, source, unc = float(cfg.scale_factor), "user", 0.0
     elif cfg.camera_height_m is not None and scale_rejected is None:
@@ -322,7 +371,8 @@ def align(cam_from_world: np.ndarray, points: np.ndarray, timestamps: np.ndarray
                      lines_up_deg=_angle_deg(z, vertical.direction) if vertical is not None else None,
                      lines_support=vertical.support if vertical is not None else None,
                      camera_up_deg=_angle_deg(z, cams_up), floor_rejected=rejected,
-                     height_spread=height_spread, tilt_spread_deg=tilt_spread, scale_rejected=scale_rejected)
+                     height_spread=height_spread, tilt_spread_deg=tilt_spread, heading_spread_deg=heading,
+                     scale_rejected=scale_rejected)
 
 
 def transform_cameras(cam_from_world: np.ndarray, world_from_sfm: np.ndarray) -> np.ndarray:

@@ -127,7 +127,7 @@ def _wrong_registrations(model: SparseModel, timestamps: list[float | None] | No
     centres = camera_centers(np.stack([model.cam_from_world[i] for i in order]))
     wrong = {i: f"{jump:.0f} steps from its neighbours" for i, jump in zip(order, off_path(centres, np.array(order)))
              if jump is not None}
-    for i, why in zip(order, detached_runs(centres, np.array(order))):
+    for i, why in zip(order, detached_runs(centres, np.array(order), viewing_depth(model))):
         if why is not None:
             wrong.setdefault(i, why)
     order = [i for i in order if i not in wrong]
@@ -197,15 +197,23 @@ def _median_step(centres: np.ndarray, idx: np.ndarray) -> float:
     return float(np.median(np.linalg.norm(np.diff(centres, axis=0), axis=1) / np.maximum(np.diff(idx), 1)))
 
 
-def detached_runs(centres: np.ndarray, idx: np.ndarray, max_steps: float = 3.0) -> list[str | None]:
+def detached_runs(centres: np.ndarray, idx: np.ndarray, depth: float | None = None, max_steps: float = 2.5,
+                  min_depth_share: float = 0.2) -> list[str | None]:
     """Cameras cut off from the drive by a jump: a step between consecutive cameras longer than
-    ``max_steps`` times the drive's median step per frame (times the frames between). Several
-    frames posed wrongly together (the last frames of a drive that ends in a turn: 0.9 m off and
-    23 degrees turned, each consistent with the other) escape :func:`off_path`, which compares a
-    camera with its neighbours; here they are one run a jump away from the rest (:func:`_cut_off`).
+    ``max_steps`` times the drive's median step per frame (times the frames between) and, given
+    the drive's viewing ``depth`` (:func:`viewing_depth`), longer than ``min_depth_share`` of it.
+    Several frames posed wrongly together (the last frames of a drive that ends in a turn: 0.9 m
+    off and 23 degrees turned, each consistent with the other) escape :func:`off_path`, which
+    compares a camera with its neighbours; here they are one run a jump away from the rest
+    (:func:`_cut_off`). A wrong registration puts a camera somewhere else, a good share of the
+    distance to what it sees away (that drive: 3 median steps, a third of it); a model bent by
+    a poor self-calibration steps as far in median steps where a hand-held camera films at 30 Hz
+    (the 7-Scenes kitchen), a hundredth of that distance: a map off by that much is better than
+    none.
 
     Args:
-        centres: (N, 3) camera centres in drive order (any units); idx: (N,) their frame indices.
+        centres: (N, 3) camera centres in drive order (any units); idx: (N,) their frame indices;
+        depth: the drive's viewing depth, in the units of ``centres`` (None: steps alone).
     Returns:
         Per camera, None, or why it is off the path.
     """
@@ -213,15 +221,31 @@ def detached_runs(centres: np.ndarray, idx: np.ndarray, max_steps: float = 3.0) 
     if n < 5:
         return [None] * n
     step = _median_step(centres, idx)
+    least = min_depth_share * depth if depth is not None else 0.0
 
     def jump(a: int, b: int) -> str | None:
         frames = max(abs(int(idx[b]) - int(idx[a])), 1)
         length = float(np.linalg.norm(centres[b] - centres[a]))
-        if step > 0 and length > max_steps * step * frames:
-            return f"{length / step:.0f} steps from the drive's camera {frames} frame(s) away"
+        if step > 0 and length > max_steps * step * frames and length > least:
+            far = f", {length / depth:.0%} of the distance to what it sees" if depth else ""
+            return f"{length / step:.1f} steps from the drive's camera {frames} frame(s) away{far}"
         return None
 
     return _cut_off(n, jump)
+
+
+def viewing_depth(model: SparseModel) -> float | None:
+    """The drive's viewing depth: the median depth of its sparse points in the registered frames
+    that see them (SfM units); None without such observations."""
+    frames = np.array(sorted(model.cam_from_world))
+    seen = np.isin(model.track_frame, frames)
+    if not seen.any():
+        return None
+    cams = np.stack([model.cam_from_world[i] for i in frames])
+    rows = np.searchsorted(frames, model.track_frame[seen])
+    points = model.points[model.track_point[seen]]
+    depth = np.einsum("nj,nj->n", cams[rows, 2, :3], points) + cams[rows, 2, 3]
+    return float(np.median(depth))
 
 
 def _cut_off(n: int, broken: Callable[[int, int], str | None]) -> list[str | None]:

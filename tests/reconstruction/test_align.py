@@ -189,6 +189,27 @@ def test_detached_runs_cut_off_frames_posed_wrongly_together_and_spare_gaps_and_
     assert [k for k, f in enumerate(detached_runs(one, np.arange(24))) if f] == [12]
     kept = np.r_[0:8, 14:24]  # six frames missing: a longer step there is no jump
     assert detached_runs(line[kept], kept) == [None] * len(kept)
+    # Given the viewing depth (4 m here), the same: those jumps are a quarter of it or more.
+    for moved, cut in ((tail, [22, 23]), (start, [0, 1, 2]), (one, [12]), (line, [])):
+        found = detached_runs(moved, np.arange(24), depth=4.0)
+        assert [k for k, f in enumerate(found) if f] == cut
+        assert all("of the distance to what it sees" in found[k] for k in cut)
+
+
+def test_detached_runs_keep_a_hand_held_drive_whose_model_bends_a_little():
+    """The 7-Scenes kitchen self-calibrated (f 14 % short): 6 mm steps at 30 Hz, 1.9 m from what
+    the camera sees, and at frame 162 a step of 3.3 median steps, 2 cm: the drive's last 38
+    frames are a little off, not somewhere else. In steps alone they are cut off; against the
+    viewing depth (1 % of it) they stay."""
+    from reconstruction.posing import detached_runs
+
+    rng = np.random.default_rng(3)
+    steps = rng.uniform(0.004, 0.008, (199, 1)) * np.array([[0.8, 0.6, 0.0]])
+    centres = np.vstack([[0, 0, 1.4], [0, 0, 1.4] + np.cumsum(steps, axis=0)])
+    centres[162:] += [0.0, 0.019, 0.003]
+    idx = np.arange(200)
+    assert [k for k, f in enumerate(detached_runs(centres, idx)) if f] == list(range(162, 200))
+    assert detached_runs(centres, idx, depth=1.9) == [None] * 200
 
 
 def test_steep_segments_cut_off_what_a_robot_cannot_climb_and_keep_ramps():

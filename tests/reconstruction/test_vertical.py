@@ -8,8 +8,15 @@ import cv2
 import numpy as np
 import pytest
 
-from data.demo_drive import camera_pose
-from reconstruction.align import AlignConfig, align, camera_centers, transform_cameras, transform_points
+from data.demo_drive import DriveConfig, camera_pose, frame_poses
+from reconstruction.align import (
+    AlignConfig,
+    align,
+    camera_centers,
+    heading_spread,
+    transform_cameras,
+    transform_points,
+)
 from reconstruction.lens import Lens
 from reconstruction.vertical import FrameLines, frame_lines, vertical_direction
 
@@ -168,3 +175,38 @@ def test_a_robot_drive_keeps_its_camera_height_scale():
     assert a.scale * np.cbrt(np.linalg.det(T[:3, :3])) == pytest.approx(1.0, rel=0.002)
     heights = camera_centers(transform_cameras(cams_sfm, a.world_from_sfm))[:, 2]
     assert np.allclose(heights, 0.3, atol=0.002)
+
+
+def test_a_steady_hand_held_camera_that_looks_about_is_left_unscaled():
+    """Someone filming a kitchen holds the camera at one height and pitch, steadier than a robot's
+    mount rocks, but pans across the room as they walk: the view swings 50 degrees either side of
+    the way they go, which no camera on a wheeled base does."""
+    rng = np.random.default_rng(8)
+    s = np.arange(40) / 39
+    cams = np.stack([camera_pose(np.array([4.0 * t, 0.0]), 0.9 * math.sin(6 * t), 1.4 + rng.normal(0, 0.005),
+                                 27 + rng.normal(0, 0.3), rng.normal(0, 0.3))[:3] for t in s])
+    T = _similarity(9)
+    cams_sfm, pts_sfm = _in_sfm(cams, T), transform_points(_floor_points(rng), T)
+    a = align(cams_sfm, pts_sfm, cfg=AlignConfig(camera_height_m=0.3), lines=_observed(cams, _room()))
+    assert a.height_spread < 0.01 and a.tilt_spread_deg < 1  # steady: the old test let it through
+    assert a.heading_spread_deg > 25 and a.scale_source == "none" and "direction of travel by" in a.scale_rejected
+    assert _up_error_deg(a, T) < 0.05
+
+
+def test_a_robot_travels_where_its_camera_looks_through_its_turns():
+    """The demo robot's drive (arcs of 90 degrees and more), its camera mounted 20 degrees to the
+    left of its heading: the view keeps its angle to the travel, in any SfM frame, through the
+    arcs and through a turn on the spot at the end (the camera ahead of the axle swings sideways
+    a few centimetres per frame, steps left out as short)."""
+    poses = frame_poses(DriveConfig())
+    cams = np.stack([camera_pose(p["position"], p["heading"] + math.radians(20), 0.3, 4.0, 0.0)[:3] for p in poses])
+    axle = camera_centers(cams[-1:])[0, :2]
+    spin = np.stack([camera_pose(axle + [0.1 * math.cos(h), 0.1 * math.sin(h)], h + math.radians(20), 0.3, 4.0, 0.0)[:3]
+                     for h in np.linspace(0, 1.5, 10)])
+    cams = np.concatenate([cams, spin])
+    T = _similarity(10)
+    up_sfm = T[:3, :3] @ [0, 0, 1.0]
+    spread = heading_spread(_in_sfm(cams, T), up_sfm)
+    assert spread is not None and spread < 0.05
+    # Too few steps to tell: no figure rather than a noisy one.
+    assert heading_spread(_in_sfm(cams[:4], T), up_sfm) is None
