@@ -184,9 +184,10 @@ def heading_spread(cam_from_world: np.ndarray, up: np.ndarray, min_steps: int = 
     A wheeled robot moves along its heading and its camera is fixed to it, so the angle between
     the camera's viewing direction and its step (both projected on the plane normal to ``up``)
     stays at the mount's yaw whatever the path; a hand-held camera looks where its holder
-    pleases. Steps shorter than half the median are left out: a robot turning on the spot moves
-    its camera sideways, a short way. The viewing direction of a step is the mean of its two
-    cameras' (the heading half-way along an arc).
+    pleases. Steps shorter than the median are left out: a robot turning on the spot moves its
+    camera sideways, a short way, and the shorter a step the more the poses' noise turns it. The
+    viewing direction of a step is the mean of its two cameras' (the heading half-way along an
+    arc).
 
     Args:
         cam_from_world: (N, 3, 4) cameras in drive order (any frame and scale).
@@ -203,7 +204,7 @@ def heading_spread(cam_from_world: np.ndarray, up: np.ndarray, min_steps: int = 
     steps = flat(np.diff(camera_centers(cam_from_world), axis=0))
     view = flat(cam_from_world[:-1, 2, :3] + cam_from_world[1:, 2, :3])
     length = np.linalg.norm(steps, axis=1)
-    keep = (length > 0) & (length >= 0.5 * np.median(length)) & (np.linalg.norm(view, axis=1) > 1e-9)
+    keep = (length > 0) & (length >= np.median(length)) & (np.linalg.norm(view, axis=1) > 1e-9)
     if keep.sum() < min_steps:
         return None
     s, v = steps[keep], view[keep]
