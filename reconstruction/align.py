@@ -29,6 +29,7 @@ from typing import Literal
 
 import numpy as np
 
+from reconstruction.focal import FocalConfig, FocalEstimate
 from reconstruction.vertical import FrameLines, VerticalConfig, vertical_direction
 
 
@@ -66,6 +67,12 @@ class AlignConfig:
     #: sweeps across the scene as it moves.
     max_heading_spread_deg: float = 15.0
     vertical: VerticalConfig = field(default_factory=VerticalConfig)
+    #: The scene's edges check a self-calibrated focal length (:mod:`reconstruction.focal`) ...
+    focal: FocalConfig = field(default_factory=FocalConfig)
+    #: ... from at least this many frames whose edges fix it: a relative difference above
+    #: ``max_focal_disagreement`` is a warning.
+    focal_min_frames: int = 5
+    max_focal_disagreement: float = 0.08
     #: RANSAC inlier distance, as a fraction of the median camera-to-point distance.
     plane_threshold: float = 0.01
     ransac_iterations: int = 2000
@@ -102,6 +109,14 @@ class Alignment:
     heading_spread_deg: float | None = None
     #: Why a camera height given was not used for scale (None: used, or none given).
     scale_rejected: str | None = None
+    #: Self-calibrated: SfM's focal length and the one the scene's edges give (pixels; None when
+    #: the intrinsics were given, or the edges fixed none), from how many frames.
+    sfm_focal_px: float | None = None
+    edge_focal_px: float | None = None
+    edge_focal_frames: int = 0
+    #: How the two disagree past ``AlignConfig.max_focal_disagreement`` (None: they agree, or
+    #: unchecked).
+    focal_mismatch: str | None = None
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -131,6 +146,9 @@ class Alignment:
         elif self.up_source == "vertical_lines":
             out.append("up comes from the scene's plumb edges (no floor plane agreed): z = 0 is the lowest camera, "
                        "not the floor")
+        if self.focal_mismatch:
+            out.append(f"the focal length is in doubt: {self.focal_mismatch}; the map may be bent and its up tilted: "
+                       "give the camera's intrinsics (--intrinsics FX,FY,CX,CY)")
         if self.scale_rejected:
             out.append(f"the camera height was not used for scale: {self.scale_rejected}")
         if not self.metric:
@@ -144,6 +162,20 @@ class Alignment:
             out.append(f"the metric scale is uncertain ({self.scale_uncertainty:.1%} from {self.scale_source}): "
                        "the cameras' heights over the floor found vary; a denser drive (higher --fps) helps")
         return out
+
+
+def check_focal(a: Alignment, sfm_focal_px: float, edges: FocalEstimate, cfg: AlignConfig) -> Alignment:
+    """``a`` with a self-calibrated focal length (pixels) checked against the one the drive's
+    edges give (:func:`reconstruction.focal.edge_focal`)."""
+    mismatch = None
+    if edges.focal_px is not None and edges.frames_used >= cfg.focal_min_frames:
+        off = sfm_focal_px / edges.focal_px - 1
+        if abs(off) > cfg.max_focal_disagreement:
+            mismatch = (f"self-calibration found {sfm_focal_px:.0f} px, {abs(off):.0%} "
+                        f"{'longer' if off > 0 else 'shorter'} than the {edges.focal_px:.0f} px the scene's straight "
+                        f"edges give ({edges.frames_used} frames; at most {cfg.max_focal_disagreement:.0%} apart)")
+    return replace(a, sfm_focal_px=sfm_focal_px, edge_focal_px=edges.focal_px, edge_focal_frames=edges.frames_used,
+                   focal_mismatch=mismatch)
 
 
 def camera_centers(cam_from_world: np.ndarray) -> np.ndarray:

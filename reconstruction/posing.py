@@ -14,9 +14,11 @@ from reconstruction.align import (
     Alignment,
     align,
     camera_centers,
+    check_focal,
     transform_cameras,
     transform_points,
 )
+from reconstruction.focal import FocalConfig, FocalEstimate, edge_focal
 from reconstruction.lens import Lens
 from reconstruction.sfm import SfmConfig, SfmError, SparseModel, reregister, run_sfm
 from reconstruction.vertical import FrameLines, frame_lines
@@ -80,6 +82,8 @@ def pose_drive(image_dir: Path, names: list[str], work_dir: Path, sfm: SfmConfig
     tested, a, cams = aligned
     if order != tested:  # frames the test aligned with were then found off the path
         a, cams = _aligned(model, order, timestamps, alignment, lines)
+    if sfm.intrinsics is None and order:  # self-calibrated: the scene's edges check its focal length
+        a = check_focal(a, model.camera_params[0], drive_focal(image_dir, names, order, alignment.focal), alignment)
     return PosedDrive(model, a, order, cams, transform_points(model.points, a.world_from_sfm),
                       sorted(flagged & set(order)))
 
@@ -100,6 +104,16 @@ def drive_lines(image_dir: Path, names: list[str], model: SparseModel, alignment
         grey = cv2.imread(str(image_dir / names[i]), cv2.IMREAD_GRAYSCALE)
         out[i] = FrameLines.empty() if grey is None else frame_lines(grey, lens, alignment.vertical)
     return out
+
+
+def drive_focal(image_dir: Path, names: list[str], frames: list[int], cfg: FocalConfig) -> FocalEstimate:
+    """The focal length (pixels) the edges of up to ``cfg.max_frames`` of ``frames`` (indices
+    into ``names``, spread evenly over them) give (:func:`reconstruction.focal.edge_focal`); an
+    unreadable image is left out."""
+    pick = [frames[k] for k in np.unique(np.linspace(0, len(frames) - 1, min(len(frames), cfg.max_frames))
+                                         .round().astype(int))]
+    greys = [g for g in (cv2.imread(str(image_dir / names[i]), cv2.IMREAD_GRAYSCALE) for i in pick) if g is not None]
+    return edge_focal(greys, cfg)
 
 
 def _aligned(model: SparseModel, order: list[int], timestamps: list[float | None] | None, alignment: AlignConfig,
