@@ -70,9 +70,12 @@ class AlignConfig:
     #: The scene's edges check a self-calibrated focal length (:mod:`reconstruction.focal`) ...
     focal: FocalConfig = field(default_factory=FocalConfig)
     #: ... from at least this many frames whose edges fix it: a relative difference above
-    #: ``max_focal_disagreement`` is a warning.
+    #: ``max_focal_disagreement`` is a warning. Twice the edges' worst error seen: they give
+    #: 1-2 % off the true focal on York Urban and SUN3D, 10 % under the 7-Scenes kitchen's given K
+    #: (with which its SfM fits best); a gross self-calibration stands out, a bend of a few
+    #: percent does not.
     focal_min_frames: int = 5
-    max_focal_disagreement: float = 0.08
+    max_focal_disagreement: float = 0.2
     #: RANSAC inlier distance, as a fraction of the median camera-to-point distance.
     plane_threshold: float = 0.01
     ransac_iterations: int = 2000
