@@ -17,6 +17,9 @@ cameras whose height over the floor and angle to up stay steady, and that travel
 A hand-held camera can be held steady in height and pitch, but it looks where its holder pleases;
 its map is then left unscaled (SfM units) rather than scaled by a height it never had.
 
+A self-calibrated focal length is checked against the one the scene's edges give
+(:func:`check_focal`, :mod:`reconstruction.focal`).
+
 The world's x axis is the first camera's viewing direction on the floor, its origin that
 camera's foot. :meth:`Alignment.warnings` words what a user must know (an up or a scale that
 could not be checked, witnesses that disagree).

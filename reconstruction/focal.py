@@ -1,8 +1,9 @@
 """The focal length from the scene's straight edges: built indoor scenes are Manhattan worlds.
 
 Self-calibrating SfM on a short hand-held drive finds the focal length in a flat valley of the
-bundle adjustment's cost (on the 7-Scenes kitchen 503 px for the true 585: the model bends, and
-up tilts with it). The scene's edges give an independent witness. Walls, floors, cabinets and
+bundle adjustment's cost (on the 7-Scenes kitchen 503 px where the sequence's K says 585: the
+model bends, and up tilts with it). The scene's edges give an independent witness, used to check
+a self-calibration (:func:`reconstruction.align.check_focal`). Walls, floors, cabinets and
 door frames run along three orthogonal directions, and the vanishing points v1, v2 of two of them
 satisfy (v1 - c) . (v2 - c) = -f^2 (c the principal point): a frame whose edges converge to two
 or three finite vanishing points fixes f; one whose edges stay parallel in the image (a vanishing
@@ -14,8 +15,7 @@ product the third) and scores each by the summed length of the segments pointing
 three vanishing points; the same random segments are drawn for every focal length, so the scores
 differ by the focal length alone. A frame whose scores peak well inside the grid is informative;
 its focal length is the middle of the peak. The drive's is the median of the informative
-frames'. The principal point is taken at
-the image centre.
+frames'. The principal point is taken at the image centre.
 """
 
 from __future__ import annotations
