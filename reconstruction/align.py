@@ -371,12 +371,12 @@ def align(cam_from_world: np.ndarray, points: np.ndarray, timestamps: np.ndarray
             scale_rejected = "no floor plane to measure it from"
         elif (height_spread > cfg.max_height_spread or tilt_spread > cfg.max_tilt_spread_deg
               or (heading is not None and heading > cfg.max_heading_spread_deg)) and not cfg.camera_height_given:
-            travel = (f" and their view's angle to their direction of travel by {heading:.0f} degrees"
-                      if heading is not None else "")
+            travel, limit = ((f" and their view's angle to their direction of travel by {heading:.0f} degrees",
+                              f", {cfg.max_tilt_spread_deg:g} and {cfg.max_heading_spread_deg:g} degrees")
+                             if heading is not None else ("", f" and {cfg.max_tilt_spread_deg:g} degrees"))
             scale_rejected = (f"the cameras' height over the floor varies by {height_spread:.1%}, their angle to up "
                               f"by {tilt_spread:.1f} degrees{travel} (on a robot's mount at most "
-                              f"{cfg.max_height_spread:.0%}, {cfg.max_tilt_spread_deg:g} and "
-                              f"{cfg.max_heading_spread_deg:g} degrees): a hand-held camera?")
+                              f"{cfg.max_height_spread:.0%}{limit}): a hand-held camera?")
     if cfg.scale_factor is not None:
         scale, source, unc = float(cfg.scale_factor), "user", 0.0
     elif cfg.camera_height_m is not None and scale_rejected is None:
