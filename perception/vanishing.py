@@ -107,7 +107,7 @@ def _ray_angle(v: np.ndarray) -> float:
     return float(np.arccos(abs(v[2]) / np.linalg.norm(v)))
 
 
-def _agrees(v: np.ndarray, direction: np.ndarray, mid: np.ndarray, sin_thr: float) -> np.ndarray:
+def segments_agree(v: np.ndarray, direction: np.ndarray, mid: np.ndarray, sin_thr: float) -> np.ndarray:
     """(K, N) bool: the sine of the angle between each of the N segments (unit ``direction``,
     midpoint ``mid``) and the line from its midpoint to each of the K homogeneous VPs ``v``
     (K, 3) is at most ``sin_thr`` (compared squared: this scores every RANSAC hypothesis)."""
@@ -134,15 +134,15 @@ def _ransac_vp(lines, direction, mid, length, available, cfg: EdgeVpConfig, rng
     if not len(hyp):
         return None
     sin_thr = np.sin(np.radians(cfg.inlier_deg))
-    scores = (_agrees(hyp, direction, mid, sin_thr) & available) @ length
+    scores = (segments_agree(hyp, direction, mid, sin_thr) & available) @ length
     v = hyp[int(np.argmax(scores))]
     for _ in range(3):  # refine: the VP closest to all inlier lines, weighted by length
-        inl = _agrees(v[None], direction, mid, sin_thr)[0] & available
+        inl = segments_agree(v[None], direction, mid, sin_thr)[0] & available
         if inl.sum() < 2:
             return None
         wl = lines[inl] * np.sqrt(length[inl])[:, None]
         v = np.linalg.svd(wl, full_matrices=False)[2][-1]
-    inl = _agrees(v[None], direction, mid, sin_thr)[0] & available
+    inl = segments_agree(v[None], direction, mid, sin_thr)[0] & available
     if inl.sum() < 3 or abs(v[2]) < 1e-6:
         return None
     return v, float(length[inl].sum()), inl

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from perception.vanishing import detect_segments
+from perception.vanishing import detect_segments, segments_agree
 
 
 @dataclass(frozen=True)
@@ -82,14 +82,6 @@ def _segments(grey: np.ndarray, cfg: FocalConfig) -> _Segments | None:
     return _Segments(ends, (ends[:, 2:] - ends[:, :2]) / length[:, None], (ends[:, :2] + ends[:, 2:]) / 2, length)
 
 
-def _pointing(vp: np.ndarray, s: _Segments, sin_thr: float) -> np.ndarray:
-    """(K, N) bool: segment n points at homogeneous vanishing point k (pixels about the centre)."""
-    tx = vp[:, 0:1] - vp[:, 2:3] * s.mid[:, 0]
-    ty = vp[:, 1:2] - vp[:, 2:3] * s.mid[:, 1]
-    cross = s.unit[:, 0] * ty - s.unit[:, 1] * tx
-    return cross * cross <= sin_thr * sin_thr * (tx * tx + ty * ty)
-
-
 def _manhattan_vps(s: _Segments, f: float, triples: tuple[np.ndarray, np.ndarray, np.ndarray]) -> np.ndarray:
     """(H, 3, 3) homogeneous vanishing points (pixels about the centre) of the Manhattan frames
     that segments a, b (one direction) and k (the second) give at focal length ``f``; frames
@@ -129,7 +121,8 @@ def frame_focal_scores(grey: np.ndarray, cfg: FocalConfig = FocalConfig()) -> tu
     for g, f in enumerate(focals):
         vps = _manhattan_vps(s, f, triples)
         valid = np.any(vps != 0, axis=2)  # (H, 3)
-        agree = (_pointing(vps.reshape(-1, 3), s, sin_thr).reshape(len(vps), 3, -1) & valid[:, :, None]).any(axis=1)
+        pointing = segments_agree(vps.reshape(-1, 3), s.unit, s.mid, sin_thr).reshape(len(vps), 3, -1)
+        agree = (pointing & valid[:, :, None]).any(axis=1)
         scores[g] = float((agree @ s.length).max())
     return focals, scores
 
