@@ -93,9 +93,7 @@ def drive_lines(image_dir: Path, names: list[str], model: SparseModel, alignment
     """Candidate plumb edges (:func:`reconstruction.vertical.frame_lines`) of up to
     ``alignment.vertical.max_frames`` registered frames spread evenly over the drive, by frame
     index; an unreadable image gives none."""
-    order = sorted(model.cam_from_world)
-    pick = [order[k] for k in np.unique(np.linspace(0, len(order) - 1, min(len(order), alignment.vertical.max_frames)
-                                                    ).round().astype(int))] if order else []
+    pick = _evenly(sorted(model.cam_from_world), alignment.vertical.max_frames)
     lens = Lens(model.camera_model, model.camera_params, model.width, model.height)
     out = {}
     for k, i in enumerate(pick):
@@ -110,10 +108,15 @@ def drive_focal(image_dir: Path, names: list[str], frames: list[int], cfg: Focal
     """The focal length (pixels) the edges of up to ``cfg.max_frames`` of ``frames`` (indices
     into ``names``, spread evenly over them) give (:func:`reconstruction.focal.edge_focal`); an
     unreadable image is left out."""
-    pick = [frames[k] for k in np.unique(np.linspace(0, len(frames) - 1, min(len(frames), cfg.max_frames))
-                                         .round().astype(int))]
-    greys = [g for g in (cv2.imread(str(image_dir / names[i]), cv2.IMREAD_GRAYSCALE) for i in pick) if g is not None]
-    return edge_focal(greys, cfg)
+    greys = [cv2.imread(str(image_dir / names[i]), cv2.IMREAD_GRAYSCALE) for i in _evenly(frames, cfg.max_frames)]
+    return edge_focal([g for g in greys if g is not None], cfg)
+
+
+def _evenly(frames: list[int], n: int) -> list[int]:
+    """Up to ``n`` of ``frames``, spread evenly over them (the first and the last included)."""
+    if not frames:
+        return []
+    return [frames[k] for k in np.unique(np.linspace(0, len(frames) - 1, min(len(frames), n)).round().astype(int))]
 
 
 def _aligned(model: SparseModel, order: list[int], timestamps: list[float | None] | None, alignment: AlignConfig,
