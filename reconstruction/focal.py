@@ -57,8 +57,6 @@ class FocalEstimate:
     focal_px: float | None  #: None when too few frames informed it
     frames_used: int  #: frames whose edges peaked at one focal length
     frames_tried: int
-    #: Relative spread of the frames' focal lengths (1.4826 MAD / median); None without any.
-    spread: float | None
 
 
 @dataclass
@@ -153,8 +151,4 @@ def edge_focal(greys: list[np.ndarray], cfg: FocalConfig = FocalConfig()) -> Foc
     """The focal length (pixels) that the frames' edges agree on: the median of the informative
     frames' (:func:`frame_focal`); frames of one camera and size."""
     found = [f for f in (frame_focal(g, cfg) for g in greys) if f is not None]
-    if not found:
-        return FocalEstimate(None, 0, len(greys), None)
-    median = float(np.median(found))
-    spread = 1.4826 * float(np.median(np.abs(np.array(found) - median))) / median
-    return FocalEstimate(median, len(found), len(greys), spread)
+    return FocalEstimate(float(np.median(found)) if found else None, len(found), len(greys))

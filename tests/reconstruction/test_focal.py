@@ -77,12 +77,12 @@ def test_a_self_calibrated_focal_length_far_from_the_edges_one_is_a_warning():
     a = Alignment(world_from_sfm=np.eye(4), scale=1.0, scale_source="none", scale_uncertainty=None,
                   up_source="floor_plane", floor_normal_sfm=[0, 0, 1.0], floor_inliers=100, up_agreement_deg=1.0,
                   camera_height_sfm=1.0)
-    edges = FocalEstimate(585.0, 14, 20, 0.02)
+    edges = FocalEstimate(585.0, 14, 20)
     bent = check_focal(a, 768.0, edges, AlignConfig())  # COLMAP's first guess, never refined
     assert bent.sfm_focal_px == 768 and bent.edge_focal_px == 585 and bent.edge_focal_frames == 14
     (warning,) = [w for w in bent.warnings() if "focal" in w]
     assert "768 px, 31% longer than the 585 px" in warning and "--intrinsics" in warning
     assert check_focal(a, 503.0, edges, AlignConfig()).focal_mismatch is None  # 14 %: within the edges' error
-    few = FocalEstimate(585.0, 4, 20, 0.02)  # too few frames fixed it: unchecked
+    few = FocalEstimate(585.0, 4, 20)  # too few frames fixed it: unchecked
     assert check_focal(a, 768.0, few, AlignConfig()).focal_mismatch is None
     assert Alignment.from_dict(bent.to_dict()).focal_mismatch == bent.focal_mismatch
