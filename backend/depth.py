@@ -37,6 +37,7 @@ from backend.stage import Stage, StageContext, config_dict, is_current, run_fold
 from backend.workers import process_map
 from reconstruction.depth import (
     StereoConfig,
+    Track,
     consistency,
     depth_range,
     fill_planar,
@@ -260,7 +261,7 @@ def run(ctx: StageContext) -> dict:
         metric = store.is_metric(con, vid)
         rows = con.execute("SELECT idx, image_path, cam_from_world, camera_model, camera_params, width, height "
                            "FROM frames WHERE version_id = ? AND registered ORDER BY idx", [vid]).fetchall()
-        seen = con.execute("SELECT t.frame_idx, t.u, t.v, p.x, p.y, p.z FROM point_tracks t JOIN sparse_points p "
+        seen = con.execute("SELECT t.frame_idx, t.u, t.v, p.x, p.y, p.z, t.point_id FROM point_tracks t JOIN sparse_points p "
                            "USING (version_id, point_id) WHERE t.version_id = ? ORDER BY t.frame_idx",
                            [vid]).fetchnumpy()
     if pose_run is None or not rows:
@@ -276,11 +277,14 @@ def run(ctx: StageContext) -> dict:
 
     # Per frame: its SfM points' pixels (at the depth size) and depths.
     points: dict[int, np.ndarray] = {}
+    tracks: dict[int, Track] = {}
     for idx, T in poses.items():
         sel = slice(*np.searchsorted(seen["frame_idx"], [idx, idx + 1]))
         world = np.c_[seen["x"][sel], seen["y"][sel], seen["z"][sel]]
         z = world @ T[2, :3] + T[2, 3]
         points[idx] = np.c_[seen["u"][sel] * sx, seen["v"][sel] * sy, z]
+        ids, first = np.unique(np.asarray(seen["point_id"][sel], np.int64), return_index=True)
+        tracks[idx] = Track(ids, world[first])
     ranges = {i: depth_range(p[:, 2], cfg.stereo) for i, p in points.items()}
     known = [r for r in ranges.values() if r is not None]
     if not known:
@@ -309,7 +313,8 @@ def run(ctx: StageContext) -> dict:
             for idx in poses:
                 near, far = ranges[idx] or fallback
                 scene = float(np.median(points[idx][:, 2])) if ranges[idx] else 0.5 * (near + far)
-                neighbours[idx] = select_neighbours(idx, poses, scene, cfg.stereo)
+                neighbours[idx] = select_neighbours(idx, poses, scene, cfg.stereo,
+                                                    tracks if cfg.stereo.by_tracks else None)
                 base[idx].update(near=near, far=far, neighbours=neighbours[idx],
                                  neighbour_paths=[paths[j] for j in neighbours[idx]],
                                  neighbour_poses=[poses[j].tolist() for j in neighbours[idx]])

@@ -14,12 +14,16 @@ by the Sim(3) (Umeyama) of the cameras (their centres and points along their axe
 - ``accuracy_icp_median_m``, ``completeness_icp_5cm``: the same after the camera alignment is
   refined by ICP of our mesh onto the reference (with scale; ``icp_scale``, ``icp_rotation_deg``
   say how far it moved): what is left is the surfaces' own error, not the trajectory's drift;
+- ``camera_rotation_error_deg``: median angle between our cameras' orientations, brought over by
+  the camera alignment, and the true ones: the share of the map's error that its poses carry (a
+  map turned by 3 degrees is 10 cm off at 2 m, whatever its depth);
 - ``fusion_check_median_m``: the ground-truth depth through our fusion, against the exact
   meshes (demo) or the raw back-projected depth (checks the fusion alone);
 - ``label_accuracy``: per map label, the share of our vertices whose nearest ground-truth visible
   point (within 5 cm) has that label and that we labelled so (null without label images);
-- ``depth_maps``: the depth stage's maps themselves against the sequence's depth (resized to
-  theirs, nearest; both within the reference's depth limit), pixels kept by stereo and pixels
+- ``depth_maps``: the depth stage's maps themselves against the sequence's depth (sampled along
+  each map's own pixel rays, nearest: its K is our camera's, which SfM may have calibrated or
+  refined; both within the reference's depth limit), pixels kept by stereo and pixels
   hole filling gave apart (``kept``, ``filled``): ``coverage`` (share of the ground truth's valid
   pixels given a depth), ``abs_rel_median`` (median |ours - truth| / truth) and ``within_5cm``
   (ours in metres by the camera alignment's scale). A real sequence's depth camera is not the
@@ -31,7 +35,7 @@ from __future__ import annotations
 import json
 import tempfile
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -83,14 +87,39 @@ def _gt_frames(seq, names: list[str], size: tuple[int, int], K: np.ndarray) -> l
     return out
 
 
-def _depth_error(ours: dict[int, tuple[np.ndarray, np.ndarray | None]], gt: list[FusionFrame], scale: float
+@dataclass(frozen=True)
+class OurDepth:
+    """One of the depth stage's maps, read back for :func:`_depth_error`."""
+
+    depth: np.ndarray  #: (H, W) float32 map units along our camera's optical axis, NaN unknown
+    filled: np.ndarray | None  #: (H, W) bool, the pixels hole filling gave; None: none recorded
+    K: np.ndarray  #: (3, 3) our camera's intrinsics at the map's size (pixel centres at +0.5)
+
+
+def truth_in_camera(truth: np.ndarray, K_truth: np.ndarray, K: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """The sequence's depth ``truth`` (h, w metres, NaN unknown; intrinsics ``K_truth``) along the
+    rays of a camera of the same pose with intrinsics ``K`` and ``size`` (W, H): nearest sample,
+    NaN where a ray leaves the truth's image. Depth along the optical axis is the same for both:
+    only where each pixel looks differs (a self-calibrated or refined K is not the sequence's)."""
+    w, h = size
+    rays = pixel_rays(K, h, w)
+    x = np.einsum("ij,jhw->ihw", K_truth, rays)
+    u, v = np.floor(x[0] / x[2]).astype(np.int64), np.floor(x[1] / x[2]).astype(np.int64)
+    inside = (u >= 0) & (u < truth.shape[1]) & (v >= 0) & (v < truth.shape[0])
+    out = np.full((h, w), np.nan, np.float32)
+    out[inside] = truth[v[inside], u[inside]]
+    return out
+
+
+def _depth_error(ours: dict[int, OurDepth], gt: list[FusionFrame], scale: float
                  ) -> dict[str, dict[str, float | None]]:
-    """The ``depth_maps`` figures (module docstring) of our depth maps (frame index -> (depth in
-    map units, filled mask or None)) against the ground-truth frames (indexed alike, same size);
-    ``scale``: metres per map unit."""
+    """The ``depth_maps`` figures (module docstring) of our depth maps (frame index -> map)
+    against the ground-truth frames (indexed alike), the truth seen through each map's own camera
+    (:func:`truth_in_camera`); ``scale``: metres per map unit."""
     err, truth, n_valid = {"kept": [], "filled": []}, {"kept": [], "filled": []}, 0
-    for idx, (depth, filled) in ours.items():
-        g = gt[idx].depth
+    for idx, ourdepth in ours.items():
+        depth, filled = ourdepth.depth, ourdepth.filled
+        g = truth_in_camera(gt[idx].depth, gt[idx].K, ourdepth.K, depth.shape[::-1])
         valid = np.isfinite(g) & (g <= REFERENCE_DEPTH_MAX_M)
         n_valid += int(valid.sum())
         d = depth * scale
@@ -164,7 +193,8 @@ def eval_fusion(folder: Path, *, stride: int = 1, limit: int | None = None, dept
     and details. ``fuse`` serves the fuse stage and the reference fused from the ground truth;
     with a ``work_dir`` kept from an earlier call only the stages whose settings changed run.
     SfM is given the sequence's intrinsics unless ``self_calibrate`` (it estimates them, as for
-    a camera of unknown intrinsics; the reference is back-projected with them either way)."""
+    a camera of unknown intrinsics) or ``pose.sfm`` has intrinsics of its own (``--intrinsics``);
+    the reference is back-projected with the sequence's either way."""
     fusion = fuse.fusion
     pose = pose or PoseConfig()
     import open3d as o3d
@@ -176,7 +206,8 @@ def eval_fusion(folder: Path, *, stride: int = 1, limit: int | None = None, dept
 
     seq = read_sequence(folder, stride, limit)
     height = seq.drive["config"]["camera_height_m"] if seq.drive else None
-    pose = replace(pose, sfm=pose.sfm if self_calibrate else with_intrinsics(pose.sfm, seq.intrinsics),
+    keep = self_calibrate or pose.sfm.intrinsics is not None  # self-calibrated, or given (--intrinsics)
+    pose = replace(pose, sfm=pose.sfm if keep else with_intrinsics(pose.sfm, seq.intrinsics),
                    align=replace(pose.align, camera_height_m=height))
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(work_dir or tmp)
@@ -196,20 +227,22 @@ def eval_fusion(folder: Path, *, stride: int = 1, limit: int | None = None, dept
             frames = con.execute("SELECT idx, cam_from_world FROM frames WHERE version_id = ? AND registered "
                                  "ORDER BY idx", [vid]).fetchall()
             size = con.execute("SELECT width, height FROM depth_maps WHERE version_id = ? LIMIT 1", [vid]).fetchone()
-            depth_rows = con.execute("SELECT frame_idx, depth_path, depth_unit FROM depth_maps WHERE version_id = ? "
+            depth_rows = con.execute("SELECT frame_idx, depth_path, depth_unit, K FROM depth_maps WHERE version_id = ? "
                                      "ORDER BY frame_idx", [vid]).fetchall()
             runs = {r[0]: json.loads(r[1]) for r in con.execute(
                 "SELECT stage, summary FROM runs WHERE site = ? AND version = ? AND status = 'done'",
                 [SITE, VERSION]).fetchall()}
         ours = read_ply(ws.version_dir(SITE, VERSION) / mesh_path)
         folder = ws.version_dir(SITE, VERSION)
-        depth_maps = {idx: (read_depth_png(folder / path, unit), read_filled(folder / path))
-                      for idx, path, unit in depth_rows}
+        depth_maps = {idx: OurDepth(read_depth_png(folder / path, unit), read_filled(folder / path),
+                                    np.asarray(K, float).reshape(3, 3)) for idx, path, unit, K in depth_rows}
     summary = json.loads(summary)
     order = [f[0] for f in frames]
     cams = np.stack([np.asarray(f[1], float).reshape(3, 4) for f in frames])
     s, R, t = camera_alignment(cams, seq.world_from_cam[order])
     vertices = (s * ours.xyz.astype(np.float64) @ R.T + t)
+    # Our cameras' orientations against the truth's after that alignment: true camera from ours.
+    turned = np.transpose(seq.world_from_cam[order, :3, :3], (0, 2, 1)) @ R @ np.transpose(cams[:, :, :3], (0, 2, 1))
 
     fx, fy, cx, cy = seq.intrinsics
     K_full = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
@@ -258,6 +291,7 @@ def eval_fusion(folder: Path, *, stride: int = 1, limit: int | None = None, dept
         "completeness_5cm": float(np.mean(comp < 0.05)), "completeness_2cm": float(np.mean(comp < 0.02)),
         "accuracy_icp_median_m": float(np.median(acc_icp)), "completeness_icp_5cm": float(np.mean(comp_icp < 0.05)),
         "icp_scale": icp_scale, "icp_rotation_deg": float(rotation_angle_deg(icp[:3, :3] / icp_scale)),
+        "camera_rotation_error_deg": float(np.median(rotation_angle_deg(turned))),
         "completeness_5cm_by_label": completeness_by_label,
         "fusion_check_median_m": float(np.median(check[np.isfinite(check)])), "reference": reference_kind,
         "label_accuracy": label_accuracy, "sim3_scale": float(s), "depth_maps": depth_figures,
@@ -279,6 +313,7 @@ def format_fusion(r: dict) -> str:
         ("completeness", f"{r['completeness_5cm']:.1%} within 5 cm, {r['completeness_2cm']:.1%} within 2 cm"),
         ("after ICP refinement", (f"{r['accuracy_icp_median_m'] * 100:.2f} cm median, {r['completeness_icp_5cm']:.1%} "
                                   f"within 5 cm (moved {r['icp_rotation_deg']:.1f} deg, scale {r['icp_scale']:.3f})")),
+        ("cameras after alignment", f"{r['camera_rotation_error_deg']:.2f} deg median from the true orientations"),
         ("fusion alone (GT depth)", f"{r['fusion_check_median_m'] * 100:.2f} cm median"),
         ("label accuracy", "n/a" if lab is None else ", ".join(
             f"{k} {v:.1%}" for k, v in lab.items() if v is not None)),

@@ -20,7 +20,7 @@ import cv2
 import duckdb
 import numpy as np
 
-from backend.depth import read_depth_png
+from backend.depth import read_depth_png, read_filled
 from backend.errors import MapreviewError
 from backend.plyio import write_ply
 from backend.stage import Stage, StageContext, is_current, run_folder
@@ -97,8 +97,10 @@ def load_frames(ctx_dir: Path, rows: list[tuple], with_labels: bool) -> tuple[li
             lab = cv2.imread(str(ctx_dir / labels_path), cv2.IMREAD_UNCHANGED)
             if lab is not None and lab.ndim == 2:
                 labels = cv2.resize(to_pinhole(lab, lens, cv2.INTER_NEAREST), (w, h), interpolation=cv2.INTER_NEAREST)
+        filled = read_filled(ctx_dir / depth_path)
         frames.append(FusionFrame(idx, depth, color, np.asarray(K, float).reshape(3, 3),
-                                  np.asarray(pose, float).reshape(3, 4), labels, conf))
+                                  np.asarray(pose, float).reshape(3, 4), labels, conf,
+                                  filled if filled is not None and filled.shape == depth.shape else None))
     return frames, notes
 
 

@@ -35,6 +35,10 @@ class StereoConfig:
     min_baseline: float = 0.04
     max_baseline: float = 0.6
     max_view_angle_deg: float = 35.0  #: neighbours look within this angle of the reference
+    #: Pick neighbours by the SfM points they share with the reference (:func:`select_neighbours`)
+    #: rather than by drive order; a triangulation angle past ``good_angle_deg`` earns no more.
+    by_tracks: bool = False
+    good_angle_deg: float = 8.0
     planes: int = 96
     window: int = 7  #: ZNCC window side (pixels)
     #: Average the best this many neighbours' scores per plane (fewer where fewer see the pixel:
@@ -105,25 +109,61 @@ def camera_center(cam_from_world: np.ndarray) -> np.ndarray:
     return -cam_from_world[:, :3].T @ cam_from_world[:, 3]
 
 
-def select_neighbours(idx: int, poses: dict[int, np.ndarray], scene_depth: float, cfg: StereoConfig) -> list[int]:
-    """Up to ``cfg.neighbours`` posed frames to match frame ``idx`` against: the nearest in
-    drive order whose baseline and viewing angle suit stereo, alternating before / after."""
+@dataclass(frozen=True)
+class Track:
+    """The SfM points one frame saw: what :func:`select_neighbours` scores overlap with."""
+
+    ids: np.ndarray  #: (N,) int64 point ids, sorted
+    xyz: np.ndarray  #: (N, 3) float64 their world positions, row for row
+
+
+def select_neighbours(idx: int, poses: dict[int, np.ndarray], scene_depth: float, cfg: StereoConfig,
+                      tracks: dict[int, Track] | None = None) -> list[int]:
+    """Up to ``cfg.neighbours`` posed frames to match frame ``idx`` against, among those within
+    ``6 * cfg.neighbours`` of it in drive order whose baseline and viewing angle suit stereo.
+
+    Without ``tracks``: the nearest in drive order, alternating before / after. With them (each
+    frame's SfM points): by what the pair can triangulate, the points both saw times their median
+    triangulation angle (capped at ``cfg.good_angle_deg``): depth precision grows with the angle,
+    the points seen in common are the overlap; the best before and after alternately, so that a
+    pixel one side occludes is seen from the other.
+    """
     ref = poses[idx]
     c0, z0 = camera_center(ref), ref[2, :3]
     cos_max = np.cos(np.radians(cfg.max_view_angle_deg))
-    out: list[int] = []
-    order = sorted(poses, key=lambda j: (abs(j - idx), j))
-    for j in order:
+    fit = []
+    for j in sorted(poses, key=lambda j: (abs(j - idx), j)):
         if j == idx:
             continue
         if abs(j - idx) > 6 * cfg.neighbours:
             break
         base = float(np.linalg.norm(camera_center(poses[j]) - c0)) / scene_depth
         if cfg.min_baseline <= base <= cfg.max_baseline and float(poses[j][2, :3] @ z0) >= cos_max:
-            out.append(j)
-            if len(out) == cfg.neighbours:
-                break
+            fit.append(j)
+    if tracks is None or idx not in tracks:
+        return fit[:cfg.neighbours]
+    score = {j: _pair_score(tracks[idx], tracks.get(j), c0, camera_center(poses[j]), cfg.good_angle_deg) for j in fit}
+    sides = [sorted((j for j in fit if (j < idx) == before and score[j] > 0), key=lambda j: (-score[j], abs(j - idx)))
+             for before in (True, False)]
+    out = []
+    while len(out) < cfg.neighbours and any(sides):
+        for side in sides:
+            if side and len(out) < cfg.neighbours:
+                out.append(side.pop(0))
     return out
+
+
+def _pair_score(a: Track, b: Track | None, ca: np.ndarray, cb: np.ndarray, cap_deg: float) -> float:
+    """Points both frames saw times their median triangulation angle (degrees, at most ``cap_deg``)."""
+    if b is None:
+        return 0.0
+    _, ia, _ = np.intersect1d(a.ids, b.ids, assume_unique=True, return_indices=True)
+    if len(ia) == 0:
+        return 0.0
+    ra, rb = a.xyz[ia] - ca, a.xyz[ia] - cb
+    cos = np.einsum("ij,ij->i", ra, rb) / np.maximum(np.linalg.norm(ra, axis=1) * np.linalg.norm(rb, axis=1), 1e-12)
+    angle = float(np.degrees(np.median(np.arccos(np.clip(cos, -1.0, 1.0)))))
+    return len(ia) * min(angle, cap_deg)
 
 
 def depth_range(points_depth: np.ndarray, cfg: StereoConfig) -> tuple[float, float] | None:

@@ -53,9 +53,16 @@ class FusionConfig:
     depth_max_m: float = 8.0  #: depths beyond this are not integrated (metric maps)
     #: Without a metric scale, depths beyond this many times the median depth are not integrated.
     depth_max_median: float = 4.0
-    #: A surface needs this much integrated weight (about: frames that saw it) to be extracted;
-    #: above 1, one frame's stray depth does not make a surface.
-    weight_threshold: float = 1.5
+    #: A surface needs more than this integrated weight (about: frames whose stereo saw it) to
+    #: be extracted; above 1, one frame's stray depth does not make a surface.
+    weight_threshold: float = 1.25
+    #: A pixel stereo measured weighs this many times one that hole filling gave (each frame's
+    #: measured pixels are integrated this many times; the weight threshold counts in them):
+    #: with 2, a surface two frames measured or one measured and one filled is kept, one only
+    #: filled depth gave needs three frames, and where filled depth disagrees with measured it
+    #: moves the surface a third as far. 1 (all alike) by measurement: 2 took the demo's
+    #: completeness below 90 %, its filled planes being as right as stereo (docs/RESULTS.md).
+    measured_weight: int = 1
     #: Initial size of the TSDF's hash map, in blocks of 16³ voxels (80 kB each); None: 1.2 x the
     #: blocks the frames' depth touches (:func:`blocks_touched`). The map grows past it, but each
     #: growth copies every block, and allocating far more than needed costs seconds too (40000
@@ -75,6 +82,7 @@ class FusionFrame:
     cam_from_world: np.ndarray  #: (3, 4)
     labels: np.ndarray | None = None  #: (H, W) uint8 :class:`Label`, or None
     confidence: np.ndarray | None = None  #: (H, W) float32 0..1 weight of each pixel's vote
+    filled: np.ndarray | None = None  #: (H, W) bool: depth hole filling gave, not stereo; None: none
 
 
 @dataclass
@@ -121,7 +129,9 @@ def _extrinsic(cam_from_world: np.ndarray) -> np.ndarray:
 
 
 def integrate(frames: Iterable[FusionFrame], voxel_m: float, cfg: FusionConfig = FusionConfig()) -> FusedMap:
-    """TSDF-fuse the frames into a mesh (world frame, metres).
+    """TSDF-fuse the frames into a mesh (world frame, metres). A frame's measured pixels weigh
+    ``cfg.measured_weight`` times its filled ones (:attr:`FusionFrame.filled`; all measured where
+    None).
 
     Raises:
         ValueError: when nothing could be fused (no valid depth in any frame).
@@ -153,12 +163,15 @@ def integrate(frames: Iterable[FusionFrame], voxel_m: float, cfg: FusionConfig =
                 raise
             continue
         vbg.integrate(blocks, depth, color, K, K, T, 1.0, depth_max, trunc_mult)
+        measured = depth if f.filled is None else o3d.t.geometry.Image(o3c.Tensor(np.where(f.filled, 0, d)))
+        for _ in range(cfg.measured_weight - 1):  # the measured pixels again: each time their weight grows by one
+            vbg.integrate(blocks, measured, color, K, K, T, 1.0, depth_max, trunc_mult)
         n += 1
     if n == 0:
         raise ValueError("no frame has valid depth: nothing to fuse")
     seconds = {"integrate": time.perf_counter() - clock}
     clock = time.perf_counter()
-    mesh = vbg.extract_triangle_mesh(weight_threshold=cfg.weight_threshold).to_legacy()
+    mesh = vbg.extract_triangle_mesh(weight_threshold=cfg.weight_threshold * cfg.measured_weight).to_legacy()
     mesh.compute_vertex_normals()
 
     def rgb(c: np.ndarray) -> np.ndarray:

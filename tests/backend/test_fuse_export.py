@@ -291,6 +291,7 @@ def test_eval_fusion_measures_a_short_drive(small_drive, tmp_path, capsys):
     assert r["frames"] == 10 and r["registered"] == 10
     assert r["accuracy_median_m"] < 0.03 and r["completeness_5cm"] > 0.75
     assert r["fusion_check_median_m"] < 0.005  # the ground truth through our TSDF reproduces the meshes
+    assert r["camera_rotation_error_deg"] < 0.5  # our cameras turned onto the truth's (demo v1: 0.15 deg)
     assert 0.005 < r["voxel_gt_m"] < 0.02  # the voxel in the ground truth's metres (the median depth / 150)
     assert r["label_accuracy"]["floor"] > 0.99  # 97.0-98.8 % in three unseeded runs; seeded 99.9 %
     # The depth maps themselves, stereo's pixels and the filled ones apart (one run: 43 % of the
@@ -454,3 +455,26 @@ def _share_near(full, small, fraction: float) -> float:
     pb, _ = trimesh.sample.sample_surface_even(b, 200000, seed=0)
     d, _ = cKDTree(pb).query(pa)
     return float((d < fraction * np.linalg.norm(a.extents)).mean())
+
+
+def test_truth_is_seen_through_our_own_camera():
+    """eval fusion's depth-map figures sample the sequence's depth along our map's rays: a slanted
+    wall rendered at f = 585 px and read through a camera of f = 525 px (a calibrated colour
+    camera) gives that camera's depths, where reading pixel for pixel is off by over 1 %."""
+    from backend.evaluate_fusion import truth_in_camera
+    from reconstruction.depth import pixel_rays
+
+    def wall(K: np.ndarray) -> np.ndarray:  # the plane 0.2 x + z = 2 (camera coordinates)
+        rays = pixel_rays(K, 240, 320)
+        return (2.0 / (0.2 * rays[0] + rays[2])).astype(np.float32)
+
+    K_truth = np.array([[292.5, 0, 160], [0, 292.5, 120], [0, 0, 1.0]])
+    K_ours = np.array([[262.5, 0, 160], [0, 262.5, 120], [0, 0, 1.0]])
+    truth, ours = wall(K_truth), wall(K_ours)
+    seen = truth_in_camera(truth, K_truth, K_ours, (320, 240))
+    known = np.isfinite(seen)
+    assert 0.1 < 1 - known.mean() < 0.3  # our wider camera's outer rays leave the truth's image
+    assert np.max(np.abs(seen[known] / ours[known] - 1)) < 0.003  # nearest sampling: within a pixel's slope
+    assert np.max(np.abs(truth / ours - 1)[known]) > 0.01  # what comparing pixel for pixel would have made of it
+    narrower = truth_in_camera(ours, K_ours, K_truth, (320, 240))  # the other way round
+    assert np.all(np.isfinite(narrower)) and np.max(np.abs(narrower / truth - 1)) < 0.003

@@ -9,6 +9,7 @@ import pytest
 
 from reconstruction.depth import (
     StereoConfig,
+    Track,
     consistency,
     fill_planar,
     fit_to_points,
@@ -228,3 +229,27 @@ def test_a_blank_wall_gets_no_invented_depth():
     K, images, poses, _ = _wall_views(np.full((600, 800), 128, np.float32), [(1.0, 0.0), (1.0, 0.0)])
     depth, score = plane_sweep(images[0], K, poses[0], images[1:], poses[1:], 1.0, 6.0, StereoConfig())
     assert not np.isfinite(depth).any() and not score.any()
+
+
+def test_neighbours_by_tracks_trade_overlap_for_triangulation_angle():
+    """Cameras 5 cm apart on a line, looking at a wall 3 m ahead, each seeing the wall's points
+    within 1 m of its own x: by drive order the nearest frames past the least baseline are taken;
+    by the SfM points they share, those where shared points times the angle (capped at 8 deg)
+    peaks: 9 frames away (8 deg at 3 m would be 42 cm, but the median shared point lies off the
+    axis, farther than 3 m), two on each side."""
+    rng = np.random.default_rng(0)
+    wall = np.c_[rng.uniform(-1, 3.5, 4000), np.full(4000, 3.0), rng.uniform(-1, 1, 4000)]
+    poses, tracks = {}, {}
+    for i in range(50):
+        x = 0.05 * i
+        R = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])  # looking along +y, z up
+        poses[i] = np.c_[R, -R @ np.array([x, 0.0, 0.0])]
+        ids = np.flatnonzero(np.abs(wall[:, 0] - x) < 1.0)
+        tracks[i] = Track(ids, wall[ids])
+    cfg = StereoConfig()
+    assert select_neighbours(25, poses, 3.0, cfg) == [22, 28, 21, 29]  # past 0.04 x 3 m = 12 cm
+    chosen = select_neighbours(25, poses, 3.0, cfg, tracks)
+    assert len(chosen) == 4 and sum(j < 25 for j in chosen) == 2
+    assert all(8 <= abs(j - 25) <= 10 for j in chosen)
+    assert chosen[:2] == [16, 34]  # the best of each side first, the earlier side first
+    assert select_neighbours(25, poses, 3.0, cfg, {}) == [22, 28, 21, 29]  # no tracks for the frame: drive order

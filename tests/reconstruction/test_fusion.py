@@ -94,6 +94,47 @@ def test_tsdf_fusion_puts_the_surfaces_where_they_are(room):
     assert set(fused.seconds) == {"integrate", "extract"}
 
 
+def test_filled_depth_weighs_less_than_measured(room):
+    """Where a frame's filled depth disagrees with measured depth, the surface stays nearer the
+    measured one: the far wall (y = 5) measured by four frames and filled 8 cm too near by the
+    other four sits a third of the way over at ``measured_weight`` 2, halfway at 1. A surface only
+    filled depth saw needs three frames."""
+    from dataclasses import replace
+
+    from reconstruction.depth import pixel_rays
+
+    frames = []
+    for f in room:
+        R, t = f.cam_from_world[:, :3], f.cam_from_world[:, 3]
+        centre_y = float((-R.T @ t)[1])
+        world_y = np.einsum("j,jhw->hw", R[:, 1], pixel_rays(K, H, W) * f.depth) + centre_y  # R^T X_cam + centre
+        wall = np.isfinite(world_y) & (world_y > 4.99)
+        if f.idx % 2:  # filled, and 8 cm too near: the point on the ray at y = 4.92
+            depth = np.where(wall, f.depth * (4.92 - centre_y) / (5.0 - centre_y), f.depth).astype(np.float32)
+            frames.append(replace(f, depth=depth, filled=wall))
+        else:
+            frames.append(replace(f, filled=np.zeros_like(wall)))
+
+    def wall_y(frames, cfg):  # the middle of the far wall, which every frame sees
+        v = integrate(frames, 0.02, cfg).vertices
+        mid = (v[:, 1] > 4.7) & (v[:, 2] > 0.8) & (v[:, 2] < 1.8) & (v[:, 0] > 1.5) & (v[:, 0] < 2.5)
+        return float(np.median(v[mid, 1])), int(mid.sum())
+
+    weighted, n = wall_y(frames, FusionConfig(measured_weight=2))
+    even, _ = wall_y(frames, FusionConfig(measured_weight=1))
+    assert n > 1000
+    assert weighted == pytest.approx(5 - 0.08 / 3, abs=0.005) and even == pytest.approx(5 - 0.04, abs=0.005)
+    cfg = FusionConfig(measured_weight=2)
+    only_filled = [replace(f, filled=np.ones((H, W), bool)) for f in room]
+    assert len(integrate(only_filled[:2], 0.02, cfg).vertices) == 0  # two frames' filled depth: nothing
+    assert len(integrate(only_filled[:3], 0.02, cfg).vertices) > 1000
+    one_each = [only_filled[0], replace(room[1], filled=np.zeros((H, W), bool))]
+    assert len(integrate(one_each, 0.02, cfg).vertices) > 1000  # one measured frame and one filled
+    for c in (cfg, FusionConfig()):
+        assert len(integrate(room[:1], 0.02, c).vertices) == 0  # one frame alone makes no surface
+    assert len(integrate(only_filled[:2], 0.02, FusionConfig()).vertices) > 1000  # all alike: two frames do
+
+
 def test_the_tsdf_is_sized_to_the_blocks_the_depth_touches(room):
     """open3d's hash map is allocated up front (80 kB a block): sized by ``blocks_touched``, not
     a fixed 40000 (3.3 GB), it holds what integration needs, and the mesh is the same."""
