@@ -24,7 +24,7 @@ import shutil
 import time
 import zipfile
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -188,11 +188,10 @@ def _finish_frame(job: dict) -> dict:
     cfg = StereoConfig(**job["stereo"])
     raw = np.load(cache / f"raw-{idx}.npz")
     depth, score = raw["depth"], raw["score"]
-    others = [np.load(cache / f"raw-{j}.npz")["depth"] for j in job["neighbours"]]
-    agree = consistency(depth, np.asarray(job["K"]), np.asarray(job["pose"]), others,
-                        [np.asarray(p) for p in job["neighbour_poses"]], cfg.agree_rel)
-    need = min(cfg.min_agree, len(others))
-    keep = np.isfinite(depth) & (agree >= need)
+    others = [np.load(cache / f"raw-{j}.npz")["depth"] for j in job["check"]]
+    agree, looked = consistency(depth, np.asarray(job["K"]), np.asarray(job["pose"]), others,
+                                [np.asarray(p) for p in job["check_poses"]], cfg.agree_rel)
+    keep = np.isfinite(depth) & (agree >= np.clip(looked, 1, cfg.min_agree))
     depth = np.where(keep, depth, np.nan).astype(np.float32)
     conf = np.where(keep, score * np.clip(agree / max(len(others), 1) + 0.5, 0, 1), 0).astype(np.float32)
     stereo_valid = float(keep.mean())
@@ -313,8 +312,11 @@ def run(ctx: StageContext) -> dict:
             for idx in poses:
                 near, far = ranges[idx] or fallback
                 scene = float(np.median(points[idx][:, 2])) if ranges[idx] else 0.5 * (near + far)
-                neighbours[idx] = select_neighbours(idx, poses, scene, cfg.stereo,
-                                                    tracks if cfg.stereo.by_tracks else None)
+                by = tracks if cfg.stereo.by_tracks else None
+                neighbours[idx] = select_neighbours(idx, poses, scene, cfg.stereo, by)
+                # The frames whose raw depth checks this one's: its stereo neighbours, then the next best.
+                more = select_neighbours(idx, poses, scene, replace(cfg.stereo, neighbours=cfg.stereo.check_views), by)
+                base[idx]["check"] = neighbours[idx] + [j for j in more if j not in neighbours[idx]]
                 base[idx].update(near=near, far=far, neighbours=neighbours[idx],
                                  neighbour_paths=[paths[j] for j in neighbours[idx]],
                                  neighbour_poses=[poses[j].tolist() for j in neighbours[idx]])
@@ -326,9 +328,9 @@ def run(ctx: StageContext) -> dict:
             for r in process_map(_sweep_frame, jobs, cfg.workers, tick):
                 if "error" in r:
                     failed[r["idx"]] = r["error"]
-            for job in jobs:  # consistency needs the neighbours' raw depths
-                job["neighbours"] = [j for j in job["neighbours"] if j not in failed]
-                job["neighbour_poses"] = [poses[j].tolist() for j in job["neighbours"]]
+            for job in jobs:  # consistency needs the checking frames' raw depths
+                job["check"] = [j for j in job["check"] if j not in failed]
+                job["check_poses"] = [poses[j].tolist() for j in job["check"]]
             jobs = [j for j in jobs if j["idx"] not in failed]
             bar.reset()
             bar.set_description(f"{ctx.site}/{ctx.version} depth: consistency")

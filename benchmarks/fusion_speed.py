@@ -76,7 +76,8 @@ def main() -> None:
     frames = []
     for i in poses:
         c = time.perf_counter()
-        agree = consistency(raw[i], K, poses[i], [raw[j] for j in nbs[i]], [poses[j] for j in nbs[i]], cfg.agree_rel)
+        agree, _ = consistency(raw[i], K, poses[i], [raw[j] for j in nbs[i]], [poses[j] for j in nbs[i]],
+                               cfg.agree_rel)
         depth = np.where(agree >= 1, raw[i], np.nan).astype(np.float32)
         t["consistency"].append(time.perf_counter() - c)
         c = time.perf_counter()

@@ -49,12 +49,15 @@ class StereoConfig:
     #: curve, as near the epipole of a forward motion or on blank walls, says nothing).
     min_margin: float = 0.25
     min_texture: float = 2.0  #: smallest grey-level standard deviation in the window
-    #: Geometric consistency: a neighbour agrees when its depth at the projected pixel is within
-    #: this relative difference; a pixel needs ``min_agree`` agreeing neighbours. 1 % rather than
-    #: 2 %: 7-Scenes' map 8.7 -> 7.8 cm median error (p90 35 -> 23 cm), the demo's 1.74 -> 1.66 cm
-    #: at the same completeness; 3 % loses on both.
+    #: Geometric consistency: a frame agrees when its raw depth at the projected pixel is within
+    #: this relative difference; a pixel needs ``min_agree`` agreeing frames among ``check_views``
+    #: (the stereo neighbours first, then the next suitable frames), or as many as had a depth
+    #: there where fewer did (at least one). 1 % rather than 2 %: 7-Scenes' map 8.7 -> 7.8 cm
+    #: median error (p90 35 -> 23 cm), the demo's 1.74 -> 1.66 cm at the same completeness; 3 %
+    #: loses on both.
     agree_rel: float = 0.01
     min_agree: int = 1
+    check_views: int = 4
     #: Depth range: SfM point depths' 2nd..98th percentiles widened by these factors.
     near_factor: float = 0.6
     far_factor: float = 1.6
@@ -383,14 +386,16 @@ def refine_depth(depth: np.ndarray, K: np.ndarray, ref: np.ndarray, K_ref: np.nd
 
 
 def consistency(depth: np.ndarray, K: np.ndarray, pose: np.ndarray, other_depths: list[np.ndarray],
-                other_poses: list[np.ndarray], rel_tol: float) -> np.ndarray:
-    """(H, W) int: how many neighbours' depth maps agree with ``depth`` at each pixel: the pixel's
-    3D point, projected into the neighbour, lands on a depth within ``rel_tol`` of its own."""
+                other_poses: list[np.ndarray], rel_tol: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per pixel of ``depth``, (H, W) int each: how many other views' depth maps agree with it (the
+    pixel's 3D point, projected into the view, lands on a depth within ``rel_tol`` of its own),
+    and how many had a depth there at all (agreeing or not: the views that could have agreed)."""
     h, w = depth.shape
     ok = np.isfinite(depth)
     cam = pixel_rays(K, h, w)[:, ok] * depth[ok]
     world = pose[:, :3].T @ (cam - pose[:, 3:4])
     agree = np.zeros(ok.sum(), np.int32)
+    looked = np.zeros(ok.sum(), np.int32)
     for D, P in zip(other_depths, other_poses):
         x = P[:, :3] @ world + P[:, 3:4]
         z = x[2]
@@ -402,9 +407,10 @@ def consistency(depth: np.ndarray, K: np.ndarray, pose: np.ndarray, other_depths
         d[inside] = D[vv[inside], uu[inside]]
         with np.errstate(invalid="ignore"):
             agree += (np.abs(d - z) <= rel_tol * z).astype(np.int32)
-    out = np.zeros((h, w), np.int32)
-    out[ok] = agree
-    return out
+        looked += np.isfinite(d)
+    out = np.zeros((2, h, w), np.int32)
+    out[0][ok], out[1][ok] = agree, looked
+    return out[0], out[1]
 
 
 def fit_to_points(prediction: np.ndarray, uv: np.ndarray, z: np.ndarray, inverse: bool,

@@ -50,9 +50,10 @@ def test_plane_sweep_recovers_the_demo_drives_depth(small_drive):
     assert np.all(score[np.isfinite(depth)] >= cfg.min_score) and np.all(score[~np.isfinite(depth)] == 0)
     # Neighbours' true depths agree with the true depth; a depth 10 % off agrees with none.
     others = [frames[j][2] for j in nb]
-    good = consistency(truth, K, pose, others, [poses[j] for j in nb], 0.02)
-    bad = consistency(truth * 1.1, K, pose, others, [poses[j] for j in nb], 0.02)
+    good, looked = consistency(truth, K, pose, others, [poses[j] for j in nb], 0.02)
+    bad, looked_bad = consistency(truth * 1.1, K, pose, others, [poses[j] for j in nb], 0.02)
     assert np.median(good[truth > 0]) >= 3 and np.mean(bad[truth > 0] > 0) < 0.05
+    assert np.all(good <= looked) and np.median(looked_bad[truth > 0]) >= 3  # they looked, and disagreed
     # Holes filled from segment planes land on the true surfaces.
     holed = depth.copy()
     holed[::2, ::2] = np.nan
