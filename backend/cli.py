@@ -159,13 +159,25 @@ def _pose_config(args: argparse.Namespace, camera_height_default: float | None):
                                  scale_factor=args.scale_factor, camera_height_given=bool(args.camera_height)))
 
 
+#: Frames whose depth checks a pixel's when more than one must agree (``--agreeing-views``).
+TWO_VIEW_CHECKS = 8
+
+
 def _depth_config(args: argparse.Namespace):
     from dataclasses import replace
 
     from backend.depth import DepthConfig
 
     cfg = DepthConfig(backend=args.dense_depth, model=args.depth_model)
-    return replace(cfg, stereo=replace(cfg.stereo, width=args.depth_width)) if args.depth_width else cfg
+    stereo = cfg.stereo
+    if args.depth_width:
+        stereo = replace(stereo, width=args.depth_width)
+    if args.agreeing_views is not None:
+        if args.agreeing_views < 1:
+            raise MapreviewError(f"--agreeing-views must be 1 or more, not {args.agreeing_views}")
+        stereo = replace(stereo, min_agree=args.agreeing_views,
+                         check_views=max(stereo.neighbours, TWO_VIEW_CHECKS if args.agreeing_views > 1 else 0))
+    return replace(cfg, stereo=stereo)
 
 
 def cmd_export(args: argparse.Namespace) -> int:
@@ -514,6 +526,10 @@ def build_parser() -> argparse.ArgumentParser:
                        help="dense depth per frame: stereo between posed neighbours (default), or the Depth "
                             "Anything V2 model (--depth-model) fitted to the SfM points")
         p.add_argument("--depth-width", type=int, metavar="PX", help="width of the depth maps (default 320)")
+        p.add_argument("--agreeing-views", type=int, metavar="N",
+                       help="keep a stereo pixel only where N other frames' depth agrees with it, of the 8 "
+                            "nearest suitable frames (default 1 of its 4 stereo neighbours; 2: more accurate, "
+                            "less complete, see docs/RESULTS.md)")
 
     p = sub.add_parser("process", parents=[common], help="run the pipeline stages not yet done for SITE/VERSION")
     p.add_argument("site")

@@ -66,3 +66,21 @@ def test_a_reader_that_leaves_early_ends_the_command_quietly(tmp_path):
     child.stdout.close()
     err = child.stderr.read().decode()
     assert child.wait(timeout=60) == 141 and "Traceback" not in err and "BrokenPipe" not in err
+
+
+def test_agreeing_views_sets_the_depth_stages_consistency_rule(tmp_path, capsys):
+    """--agreeing-views 2: two agreeing frames of the 8 nearest suitable ones; 1 (or none given)
+    is the default, one of the 4 stereo neighbours; 0 is refused with one line."""
+    import argparse
+
+    from backend.cli import _depth_config
+
+    def stereo(n):
+        return _depth_config(argparse.Namespace(dense_depth="plane-sweep", depth_model="m", depth_width=None,
+                                                agreeing_views=n)).stereo
+
+    assert (stereo(2).min_agree, stereo(2).check_views) == (2, 8)
+    assert (stereo(None).min_agree, stereo(None).check_views) == (1, 4) == (stereo(1).min_agree, stereo(1).check_views)
+    ws = tmp_path / "ws"
+    assert main(["--workspace", str(ws), "process", "s", "v1", "--agreeing-views", "0"]) == 2
+    assert "--agreeing-views must be 1 or more" in capsys.readouterr().err
