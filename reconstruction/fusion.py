@@ -163,9 +163,10 @@ def integrate(frames: Iterable[FusionFrame], voxel_m: float, cfg: FusionConfig =
                 raise
             continue
         vbg.integrate(blocks, depth, color, K, K, T, 1.0, depth_max, trunc_mult)
-        measured = depth if f.filled is None else o3d.t.geometry.Image(o3c.Tensor(np.where(f.filled, 0, d)))
-        for _ in range(cfg.measured_weight - 1):  # the measured pixels again: each time their weight grows by one
-            vbg.integrate(blocks, measured, color, K, K, T, 1.0, depth_max, trunc_mult)
+        if cfg.measured_weight > 1:  # the measured pixels again: each time their weight grows by one
+            measured = depth if f.filled is None else o3d.t.geometry.Image(o3c.Tensor(np.where(f.filled, 0, d)))
+            for _ in range(cfg.measured_weight - 1):
+                vbg.integrate(blocks, measured, color, K, K, T, 1.0, depth_max, trunc_mult)
         n += 1
     if n == 0:
         raise ValueError("no frame has valid depth: nothing to fuse")
