@@ -176,7 +176,7 @@ def _depth_config(args: argparse.Namespace):
         if args.agreeing_views < 1:
             raise MapreviewError(f"--agreeing-views must be 1 or more, not {args.agreeing_views}")
         stereo = replace(stereo, min_agree=args.agreeing_views,
-                         check_views=max(stereo.neighbours, TWO_VIEW_CHECKS if args.agreeing_views > 1 else 0))
+                         check_views=TWO_VIEW_CHECKS if args.agreeing_views > 1 else stereo.check_views)
     return replace(cfg, stereo=stereo)
 
 

@@ -276,14 +276,15 @@ def run(ctx: StageContext) -> dict:
 
     # Per frame: its SfM points' pixels (at the depth size) and depths.
     points: dict[int, np.ndarray] = {}
-    tracks: dict[int, Track] = {}
+    tracks: dict[int, Track] | None = {} if cfg.stereo.by_tracks else None  # neighbours by shared points
     for idx, T in poses.items():
         sel = slice(*np.searchsorted(seen["frame_idx"], [idx, idx + 1]))
         world = np.c_[seen["x"][sel], seen["y"][sel], seen["z"][sel]]
         z = world @ T[2, :3] + T[2, 3]
         points[idx] = np.c_[seen["u"][sel] * sx, seen["v"][sel] * sy, z]
-        ids, first = np.unique(np.asarray(seen["point_id"][sel], np.int64), return_index=True)
-        tracks[idx] = Track(ids, world[first])
+        if tracks is not None:
+            ids, first = np.unique(np.asarray(seen["point_id"][sel], np.int64), return_index=True)
+            tracks[idx] = Track(ids, world[first])
     ranges = {i: depth_range(p[:, 2], cfg.stereo) for i, p in points.items()}
     known = [r for r in ranges.values() if r is not None]
     if not known:
@@ -309,13 +310,13 @@ def run(ctx: StageContext) -> dict:
     try:
         if cfg.backend == "plane-sweep":
             neighbours = {}
+            checking = replace(cfg.stereo, neighbours=cfg.stereo.check_views)
             for idx in poses:
                 near, far = ranges[idx] or fallback
                 scene = float(np.median(points[idx][:, 2])) if ranges[idx] else 0.5 * (near + far)
-                by = tracks if cfg.stereo.by_tracks else None
-                neighbours[idx] = select_neighbours(idx, poses, scene, cfg.stereo, by)
+                neighbours[idx] = select_neighbours(idx, poses, scene, cfg.stereo, tracks)
                 # The frames whose raw depth checks this one's: its stereo neighbours, then the next best.
-                more = select_neighbours(idx, poses, scene, replace(cfg.stereo, neighbours=cfg.stereo.check_views), by)
+                more = select_neighbours(idx, poses, scene, checking, tracks)
                 base[idx]["check"] = neighbours[idx] + [j for j in more if j not in neighbours[idx]]
                 base[idx].update(near=near, far=far, neighbours=neighbours[idx],
                                  neighbour_paths=[paths[j] for j in neighbours[idx]],

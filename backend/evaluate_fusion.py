@@ -68,6 +68,21 @@ SITE, VERSION = "eval", "sequence"
 REFERENCE_DEPTH_MAX_M = FusionConfig().depth_max_m
 
 
+def truth_frames(seq, size: tuple[int, int]) -> list[FusionFrame]:
+    """The sequence's ground-truth frames (:func:`_gt_frames`) at ``size`` (W, H), with the
+    sequence's K scaled to it (its principal point taken at the centre of its own image)."""
+    fx, fy, cx, cy = seq.intrinsics
+    K_full = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+    w0 = int(round(2 * cx)) or size[0]
+    return _gt_frames(seq, seq.names, tuple(size), scale_intrinsics(K_full, size[0] / w0))
+
+
+def camera_turns(cam_from_world: np.ndarray, gt_world_from_cam: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) rotations true camera from ours, of our (N, 3, 4) cameras brought over by the
+    alignment's rotation ``R`` (gt ~ s R ours + t) against the truth's (N, 4, 4)."""
+    return np.transpose(gt_world_from_cam[:, :3, :3], (0, 2, 1)) @ R @ np.transpose(cam_from_world[:, :, :3], (0, 2, 1))
+
+
 def _gt_frames(seq, names: list[str], size: tuple[int, int], K: np.ndarray) -> list[FusionFrame]:
     """Ground-truth depth (resized to ``size``), colour and labels of the sequence's frames."""
     out = []
@@ -241,14 +256,9 @@ def eval_fusion(folder: Path, *, stride: int = 1, limit: int | None = None, dept
     cams = np.stack([np.asarray(f[1], float).reshape(3, 4) for f in frames])
     s, R, t = camera_alignment(cams, seq.world_from_cam[order])
     vertices = (s * ours.xyz.astype(np.float64) @ R.T + t)
-    # Our cameras' orientations against the truth's after that alignment: true camera from ours.
-    turned = np.transpose(seq.world_from_cam[order, :3, :3], (0, 2, 1)) @ R @ np.transpose(cams[:, :, :3], (0, 2, 1))
+    turned = camera_turns(cams, seq.world_from_cam[order], R)
 
-    fx, fy, cx, cy = seq.intrinsics
-    K_full = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
-    w0 = int(round(2 * cx)) or size[0]
-    K = scale_intrinsics(K_full, size[0] / w0)
-    gt = _gt_frames(seq, seq.names, tuple(size), K)
+    gt = truth_frames(seq, tuple(size))
     depth_figures = _depth_error(depth_maps, gt, s)
     raw, raw_labels = _backproject(gt, REFERENCE_DEPTH_MAX_M)
     visible, visible_labels = _thin(raw, raw_labels, 0.02)

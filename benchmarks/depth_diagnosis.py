@@ -31,19 +31,26 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from backend.depth import DepthConfig, read_depth_png, read_filled  # noqa: E402
 from backend.evaluate import read_sequence  # noqa: E402
-from backend.evaluate_fusion import REFERENCE_DEPTH_MAX_M, SITE, VERSION, eval_fusion, truth_in_camera  # noqa: E402
+from backend.evaluate_fusion import (  # noqa: E402
+    REFERENCE_DEPTH_MAX_M,
+    SITE,
+    VERSION,
+    camera_turns,
+    eval_fusion,
+    truth_frames,
+    truth_in_camera,
+)
 from backend.fuse import FuseConfig  # noqa: E402
 from backend.pose import PoseConfig  # noqa: E402
 from backend.workspace import Workspace  # noqa: E402
 from reconstruction.align import camera_centers  # noqa: E402
-from reconstruction.depth import StereoConfig, scale_intrinsics  # noqa: E402
+from reconstruction.depth import StereoConfig  # noqa: E402
 from reconstruction.fusion import FusionConfig  # noqa: E402
 from reconstruction.pose_metrics import camera_alignment, rotation_angle_deg, umeyama  # noqa: E402
 from reconstruction.sfm import with_intrinsics  # noqa: E402
@@ -53,22 +60,16 @@ def depth_figures(ws: Workspace, seq, s: float) -> dict:
     """The ``depth`` diagnosis of the version's depth maps; ``s``: metres per map unit."""
     with ws.store().reader() as con:
         vid = ws.store().require_version(con, SITE, VERSION)
-        rows = con.execute("SELECT frame_idx, depth_path, depth_unit, K FROM depth_maps WHERE version_id = ? "
-                           "ORDER BY frame_idx", [vid]).fetchall()
+        rows = con.execute("SELECT frame_idx, depth_path, depth_unit, K, width, height FROM depth_maps "
+                           "WHERE version_id = ? ORDER BY frame_idx", [vid]).fetchall()
     folder = ws.version_dir(SITE, VERSION)
-    fx, _, cx, _ = seq.intrinsics
+    gt = truth_frames(seq, (rows[0][4], rows[0][5]))
     ratios, errors = [], []
-    for idx, path, unit, K in rows:
+    for idx, path, unit, K, w, h in rows:
         depth = read_depth_png(folder / path, unit) * s
         filled = read_filled(folder / path)
-        h, w = depth.shape
-        stem = seq.names[idx].split(".color.")[0]
-        raw = cv2.imread(str(seq.folder / f"{stem}.depth.png"), cv2.IMREAD_UNCHANGED)
-        truth = cv2.resize(raw, (w, h), interpolation=cv2.INTER_NEAREST).astype(np.float32) / 1000.0
-        truth[(truth <= 0) | (truth > REFERENCE_DEPTH_MAX_M)] = np.nan
-        K_truth = scale_intrinsics(np.array([[fx, 0, cx], [0, seq.intrinsics[1], seq.intrinsics[3]], [0, 0, 1.0]]),
-                                   w / round(2 * cx))
-        truth = truth_in_camera(truth, K_truth, np.asarray(K, float).reshape(3, 3), (w, h))
+        truth = np.where(gt[idx].depth <= REFERENCE_DEPTH_MAX_M, gt[idx].depth, np.nan)
+        truth = truth_in_camera(truth, gt[idx].K, np.asarray(K, float).reshape(3, 3), (w, h))
         keep = np.isfinite(depth) & np.isfinite(truth)
         if filled is not None:
             keep &= ~filled
@@ -91,7 +92,7 @@ def camera_figures(cams: np.ndarray, truth: np.ndarray) -> dict:
     out = {}
     for name, (_, R, _) in (("centres", umeyama(camera_centers(cams), truth[:, :3, 3])),
                             ("centres_and_axes", camera_alignment(cams, truth))):
-        offset = np.transpose(truth[:, :3, :3], (0, 2, 1)) @ R @ np.transpose(cams[:, :, :3], (0, 2, 1))
+        offset = camera_turns(cams, truth, R)
         mean = Rotation.from_matrix(offset).mean()
         rest = mean.as_matrix().T @ offset
         out[name] = {"median_deg": float(np.median(rotation_angle_deg(offset))),
@@ -128,8 +129,8 @@ def main() -> None:
                              "ORDER BY idx", [vid]).fetchall()
     order = [f[0] for f in frames]
     cams = np.stack([np.asarray(f[1], float).reshape(3, 4) for f in frames])
-    s, _, _ = camera_alignment(cams, seq.world_from_cam[order])
-    result |= {"depth": depth_figures(ws, seq, s), "cameras": camera_figures(cams, seq.world_from_cam[order]),
+    result |= {"depth": depth_figures(ws, seq, result["sim3_scale"]),
+               "cameras": camera_figures(cams, seq.world_from_cam[order]),
                "settings": {"intrinsics": K, "camera_model": args.camera_model, "stereo": json.loads(args.stereo),
                             "fusion": json.loads(args.fusion)}}
     print(json.dumps(result, indent=1))

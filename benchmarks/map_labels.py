@@ -24,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from backend.evaluate import read_sequence  # noqa: E402
 from backend.evaluate_changes import _gt_from_map, _site_versions  # noqa: E402
-from backend.evaluate_fusion import REFERENCE_DEPTH_MAX_M, _backproject, _gt_frames, _thin  # noqa: E402
+from backend.evaluate_fusion import REFERENCE_DEPTH_MAX_M, _backproject, _thin, truth_frames  # noqa: E402
 from backend.mapview import load_map_view  # noqa: E402
 from backend.workspace import Workspace  # noqa: E402
 from perception.labels import Label  # noqa: E402
@@ -41,10 +41,9 @@ def main() -> None:
     out = {"site": args.site, "versions": {}}
     for version, source in _site_versions(ws, args.site):
         seq = read_sequence(source, args.stride)
-        fx, fy, cx, cy = seq.intrinsics
-        K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
-        size = (int(round(2 * cx)), int(round(2 * cy)))
-        points, labels = _backproject(_gt_frames(seq, seq.names, size, K), REFERENCE_DEPTH_MAX_M)
+        _, _, cx, cy = seq.intrinsics
+        points, labels = _backproject(truth_frames(seq, (int(round(2 * cx)), int(round(2 * cy)))),
+                                      REFERENCE_DEPTH_MAX_M)
         points, labels = _thin(points, labels, 0.02)
         folded = np.array([int(_TO_MAP.get(Label(v), Label.OTHER)) if v < len(Label) else 0 for v in range(256)],
                           np.uint8)[labels]
